@@ -1,0 +1,49 @@
+"""wasserstein_est: state estimation by Wasserstein distance minimization.
+
+The measurement update is posed as finding the map (prior, measurement) ->
+posterior whose posterior *error* distribution is closest in 2-Wasserstein
+distance to a Dirac at the origin (Prabhat and Bhattacharya).  It recovers
+the Kalman filter (Theorem 1), the Gaussian Sum Filter as the minimizer of a
+convex upper bound (Theorem 2), and the non-convex nGSF.
+"""
+
+from ._validation import RepairWarning
+from .distributions import Gaussian, GaussianMixture
+from .gsf import GSFStep, gsf_step, gsf_update
+from .kalman import KalmanStep, gain_update, kalman_gain, kalman_step, kalman_update
+from .measurement import LinearMeasurement
+from .objectives import (
+    component_costs,
+    error_map,
+    gsf_bound_objective,
+    joint_second_moment,
+    ngsf_objective,
+    w2_squared_linear_map,
+)
+from .wasserstein import bures_w2_squared, w2_gaussian, w2_to_dirac
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Gaussian",
+    "GaussianMixture",
+    "GSFStep",
+    "KalmanStep",
+    "LinearMeasurement",
+    "RepairWarning",
+    "bures_w2_squared",
+    "component_costs",
+    "error_map",
+    "gsf_bound_objective",
+    "joint_second_moment",
+    "ngsf_objective",
+    "w2_squared_linear_map",
+    "gain_update",
+    "gsf_step",
+    "gsf_update",
+    "kalman_gain",
+    "kalman_step",
+    "kalman_update",
+    "w2_gaussian",
+    "w2_to_dirac",
+]

@@ -1,0 +1,176 @@
+"""Input validators, in the manner of ``sklearn.utils.validation``.
+
+Every validator raises :class:`ValueError` whose message names the argument,
+says what was expected and what arrived.  Nothing here repairs its input
+silently: repairs (symmetrizing, renormalizing) are opt-in keyword options of
+the public constructors, and they warn with :class:`RepairWarning` when they
+change anything beyond round-off.
+
+Tolerances
+----------
+SYMMETRY_RTOL
+    ``max |P - P^T| <= SYMMETRY_RTOL * max |P|``.  1e-9 admits the round-off of
+    covariance formulas evaluated in float64 on matrices with condition number
+    up to ~1e8, and rejects any matrix that is asymmetric by intent.
+PSD_RTOL
+    smallest eigenvalue ``>= -PSD_RTOL * largest |eigenvalue|``.  ``eigvalsh``
+    returns eigenvalues with absolute error ~ ``eps * ||P||``, so 1e-10 keeps
+    exactly singular (rank-deficient) covariances and rejects indefinite ones.
+WEIGHT_ATOL
+    ``|sum(weights) - 1| <= WEIGHT_ATOL``, the tolerance scikit-learn's
+    ``GaussianMixture`` uses for its ``weights_init``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SYMMETRY_RTOL = 1e-9
+PSD_RTOL = 1e-10
+WEIGHT_ATOL = 1e-8
+
+
+class RepairWarning(UserWarning):
+    """An opt-in repair (symmetrize, renormalize) changed its input."""
+
+
+def _index_label(name: str, index: tuple[int, ...]) -> str:
+    if not index:
+        return name
+    return f"{name}[{', '.join(str(i) for i in index)}]"
+
+
+def check_array(a, name: str, *, ndim: int | None = None, shape=None) -> np.ndarray:
+    """Return ``a`` as a float64 array after checking rank, shape and finiteness.
+
+    Parameters
+    ----------
+    a : array-like
+    name : str
+        The argument's name, used in error messages.
+    ndim : int, optional
+        Required number of dimensions.
+    shape : tuple of (int or None), optional
+        Required shape; ``None`` entries match any length.
+    """
+    try:
+        arr = np.array(a, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array; got {type(a).__name__} ({exc})") from None
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-dimensional; got shape {arr.shape}")
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != t for s, t in zip(shape, arr.shape)):
+            expected = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+            raise ValueError(f"{name} must have shape {expected}; got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(
+            f"{name} must be finite; {_index_label(name, tuple(int(i) for i in bad))} is {arr[tuple(bad)]}"
+        )
+    return arr
+
+
+def check_covariance(cov, name: str, *, dim: int | None = None, symmetrize: bool = False) -> np.ndarray:
+    """Validate one covariance ``(n, n)`` or a stack ``(..., n, n)``.
+
+    Checks finiteness, squareness, symmetry (:data:`SYMMETRY_RTOL`) and
+    positive semi-definiteness (:data:`PSD_RTOL`).  With ``symmetrize=True``
+    the symmetric part ``(P + P^T) / 2`` is taken first, with a
+    :class:`RepairWarning` if that changed more than round-off.
+    """
+    arr = check_array(cov, name)
+    if arr.ndim < 2 or arr.shape[-1] != arr.shape[-2]:
+        raise ValueError(f"{name} must be square (..., n, n); got shape {arr.shape}")
+    if dim is not None and arr.shape[-1] != dim:
+        raise ValueError(f"{name} must be {dim} x {dim} to match the state dimension; got shape {arr.shape}")
+    scale = np.max(np.abs(arr), axis=(-2, -1))
+    asym = np.max(np.abs(arr - np.swapaxes(arr, -1, -2)), axis=(-2, -1))
+    bad_sym = asym > SYMMETRY_RTOL * scale
+    if symmetrize:
+        if np.any(bad_sym):
+            import warnings
+
+            warnings.warn(
+                f"{name}: symmetrized a covariance that was asymmetric by up to {np.max(asym):.3g}",
+                RepairWarning,
+                stacklevel=3,
+            )
+        arr = 0.5 * (arr + np.swapaxes(arr, -1, -2))
+    elif np.any(bad_sym):
+        idx = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad_sym))[0]) if arr.ndim > 2 else ()
+        a = asym[idx] if idx else asym
+        s = scale[idx] if idx else scale
+        raise ValueError(
+            f"{_index_label(name, idx)} must be symmetric; max |P - P^T| = {float(a):.3g} "
+            f"(relative {float(a) / float(s):.3g} > {SYMMETRY_RTOL:g}); pass symmetrize=True to repair"
+        )
+    eig = np.linalg.eigvalsh(arr)
+    emin = eig[..., 0]
+    emax = np.max(np.abs(eig), axis=-1)
+    bad_psd = emin < -PSD_RTOL * emax
+    if np.any(bad_psd):
+        idx = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad_psd))[0]) if arr.ndim > 2 else ()
+        e = emin[idx] if idx else emin
+        raise ValueError(
+            f"{_index_label(name, idx)} must be symmetric positive semi-definite; "
+            f"smallest eigenvalue {float(e):.3g}"
+        )
+    return arr
+
+
+def check_weights(weights, name: str, *, size: int | None = None, renormalize: bool = False) -> np.ndarray:
+    """Validate mixture weights: 1-D, finite, non-negative, summing to one.
+
+    The sum must be within :data:`WEIGHT_ATOL` of one unless
+    ``renormalize=True``, which divides by the sum (with a
+    :class:`RepairWarning` if the sum was off by more than the tolerance).
+    """
+    w = check_array(weights, name, ndim=1)
+    if size is not None and w.shape[0] != size:
+        raise ValueError(f"{name} must have {size} entries (one per component); got {w.shape[0]}")
+    if w.shape[0] == 0:
+        raise ValueError(f"{name} must have at least one entry; got none")
+    if np.any(w < 0):
+        i = int(np.argmax(w < 0))
+        raise ValueError(f"{name} must be non-negative; {name}[{i}] = {w[i]:.6g}")
+    total = float(np.sum(w))
+    if renormalize:
+        if total <= 0:
+            raise ValueError(f"{name} cannot be renormalized: they sum to {total:.6g}")
+        if abs(total - 1.0) > WEIGHT_ATOL:
+            import warnings
+
+            warnings.warn(f"{name}: renormalized weights that summed to {total:.12g}", RepairWarning, stacklevel=3)
+        return w / total
+    if abs(total - 1.0) > WEIGHT_ATOL:
+        raise ValueError(
+            f"{name} must sum to one (within {WEIGHT_ATOL:g}); they sum to {total:.12g}; "
+            "pass renormalize=True to repair"
+        )
+    return w
+
+
+def check_measurement(y, dim: int, name: str = "y") -> np.ndarray:
+    """Validate a measurement vector of length ``dim`` (a scalar is accepted when ``dim == 1``)."""
+    arr = check_array(y, name)
+    if arr.ndim == 0 and dim == 1:
+        arr = arr.reshape(1)
+    if arr.shape != (dim,):
+        raise ValueError(f"{name} must have shape ({dim},) to match the measurement model; got {arr.shape}")
+    return arr
+
+
+def check_rng(rng) -> np.random.Generator:
+    """Turn ``None``, an int seed or a Generator into a ``numpy.random.Generator``."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None or isinstance(rng, (int, np.integer)):
+        return np.random.default_rng(rng)
+    raise ValueError(f"rng must be None, an int seed or a numpy.random.Generator; got {type(rng).__name__}")
+
+
+def freeze(a: np.ndarray) -> np.ndarray:
+    """Mark an array read-only (the types built on it are immutable)."""
+    a.setflags(write=False)
+    return a

@@ -1,0 +1,118 @@
+r"""Gaussian Sum Filter measurement update: the minimizer of the bound (ubound), Theorem 2.
+
+For a prior :math:`\sum_i \lambda_i^- \mathcal N(x_i, P_i)` and the sensor
+:math:`y = Cx + n`, the paper's Algorithm 1 updates each component with its
+own Kalman gain (eqs. (Hi), (Gi)) and reweights by the measurement
+likelihood (eq. (lamu)):
+
+.. math::
+
+    S_i &= C P_i C^T + R, \qquad H_i = P_i C^T S_i^{-1}, \\
+    x_i^+ &= x_i + H_i (y - C x_i), \qquad P_i^+ = (I - H_i C) P_i (I - H_i C)^T + H_i R H_i^T, \\
+    \lambda_i^+ &= \frac{\lambda_i^- \mathcal N(y; C x_i, S_i)}{\sum_j \lambda_j^- \mathcal N(y; C x_j, S_j)}.
+
+(The paper prints the innovation covariance in eq. (lamu) as
+:math:`C^T \Sigma_i C + R`; the dimensionally consistent
+:math:`C \Sigma_i C^T + R` is meant and used.)  For a linear Gaussian sensor
+this posterior is exactly Bayes' rule.  The weights are computed in the log
+domain (``numpy.logaddexp.reduce``, a stable log-sum-exp), so a measurement far from every component still
+gives finite weights that sum to one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from .distributions import GaussianMixture
+from .kalman import CovarianceForm, LinearUpdateBatch, linear_update_batch
+from .measurement import LinearMeasurement
+
+
+@dataclass(frozen=True)
+class GSFStep:
+    """The result of a GSF update with its per-component quantities."""
+
+    posterior: GaussianMixture  #: the posterior mixture
+    gains: np.ndarray  #: Kalman gains H_i, (M, n, m)
+    log_weights: np.ndarray  #: log lambda_i^+, (M,); -inf where lambda_i^- = 0
+    log_likelihood: float  #: log p(y) = log sum_i lambda_i^- N(y; C x_i, S_i)
+    batch: LinearUpdateBatch  #: innovations, innovation covariances, component log-likelihoods
+
+
+def _check_mixture_pair(prior: GaussianMixture, meas: LinearMeasurement) -> None:
+    if not isinstance(prior, GaussianMixture):
+        raise ValueError(f"prior_mixture must be a GaussianMixture; got {type(prior).__name__}")
+    if not isinstance(meas, LinearMeasurement):
+        raise ValueError(f"meas must be a LinearMeasurement; got {type(meas).__name__}")
+    meas.check_state_dim(prior.dim, "prior_mixture")
+
+
+def bayes_log_weights(prior_weights: np.ndarray, log_likelihoods: np.ndarray) -> tuple[np.ndarray, float]:
+    r"""Normalized log posterior weights :math:`\log\lambda_i^- + \ell_i - \log\sum_j e^{\log\lambda_j^- + \ell_j}`.
+
+    Returns the log weights and the log evidence.
+    """
+    log_prior = np.log(prior_weights, out=np.full(prior_weights.shape, -np.inf), where=prior_weights > 0)
+    unnorm = log_prior + log_likelihoods
+    lse = float(np.logaddexp.reduce(unnorm))  # the numerically stable log-sum-exp ufunc reduction
+    return unnorm - lse, lse
+
+
+def gsf_step(
+    prior_mixture: GaussianMixture,
+    meas: LinearMeasurement,
+    y,
+    *,
+    covariance_form: CovarianceForm = "joseph",
+) -> GSFStep:
+    """GSF update returning the posterior and its per-component quantities.
+
+    See :func:`gsf_update`.
+    """
+    _check_mixture_pair(prior_mixture, meas)
+    yv = meas.check_y(y)
+    b = linear_update_batch(
+        prior_mixture.means,
+        prior_mixture.covs,
+        meas.C,
+        meas.R,
+        yv,
+        covariance_form=covariance_form,
+    )
+    logw, lse = bayes_log_weights(prior_mixture.weights, b.log_likelihoods)
+    w = np.exp(logw)
+    w /= w.sum()  # exact normalization of the float weights; logw already normalized
+    post = GaussianMixture._trusted(w, b.means, b.covs)
+    return GSFStep(post, b.gains, logw, lse, b)
+
+
+def gsf_update(
+    prior_mixture: GaussianMixture,
+    meas: LinearMeasurement,
+    y,
+    *,
+    covariance_form: CovarianceForm = "joseph",
+) -> GaussianMixture:
+    """Posterior mixture of the Gaussian Sum Filter (the paper's Algorithm 1).
+
+    Vectorized over components (no Python loop over M).
+
+    Parameters
+    ----------
+    prior_mixture : GaussianMixture
+        Prior with M components of dimension n.
+    meas : LinearMeasurement
+        The sensor, with C of shape (m, n).
+    y : array-like (m,)
+        The measurement.
+    covariance_form : {"joseph", "standard"}
+        How each component covariance is evaluated (see :func:`kalman_step`).
+
+    Raises
+    ------
+    ValueError
+        On mismatched dimensions, a non-finite ``y``, or an innovation
+        covariance that is not positive definite (naming the component).
+    """
+    return gsf_step(prior_mixture, meas, y, covariance_form=covariance_form).posterior

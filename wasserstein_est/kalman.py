@@ -1,0 +1,188 @@
+r"""Closed-form Kalman measurement update: the minimizer of Theorem 1.
+
+With the linear map :math:`x^+ = G x^- + H y` and the orthogonality condition
+:math:`E[x^- e^{-T}] = 0`, minimizing :math:`W_2^2(p_{e^+}, \delta_0)` gives
+(the paper's eqs. (H), (G), (sigmae+), (update))
+
+.. math::
+
+    S &= C P C^T + R, \qquad K = P C^T S^{-1}, \qquad G = I - K C, \\
+    x^+ &= x + K (y - C x), \\
+    P^+ &= (I - K C) P (I - K C)^T + K R K^T \quad (= P - K S K^T).
+
+For an arbitrary gain :math:`H` the posterior-error covariance is the Joseph
+form :math:`(I - HC) P (I - HC)^T + H R H^T`, which :func:`gain_update`
+computes (nGSF's gains are not Kalman gains).
+
+The kernels work on stacks of components ``(M, n)``, ``(M, n, n)`` so that
+the Gaussian-sum update is the same code without a Python loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ._validation import check_array
+from .distributions import Gaussian, _LOG_2PI
+from .linalg import chol_logdet, chol_solve, cholesky_or_raise, symmetric_part
+from .measurement import LinearMeasurement
+
+CovarianceForm = Literal["joseph", "standard"]
+
+
+@dataclass(frozen=True)
+class LinearUpdateBatch:
+    """Per-component quantities of a linear Gaussian update (arrays over a leading axis M)."""
+
+    gains: np.ndarray  #: K_i, (M, n, m)
+    innovations: np.ndarray  #: y - C x_i, (M, m)
+    innovation_covs: np.ndarray  #: S_i = C P_i C^T + R, (M, m, m)
+    log_likelihoods: np.ndarray  #: log N(y; C x_i, S_i), (M,)
+    means: np.ndarray  #: x_i + K_i (y - C x_i), (M, n)
+    covs: np.ndarray  #: posterior covariances, (M, n, n)
+
+
+def innovation_covariance(covs: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    r""":math:`S_i = C P_i C^T + R` for covs (M, n, n) -> (M, m, m)."""
+    return symmetric_part(C @ covs @ C.T + R)
+
+
+def joseph_covariance(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    r"""Joseph form :math:`(I - H_i C) P_i (I - H_i C)^T + H_i R H_i^T`, batched; valid for any gain."""
+    n = covs.shape[-1]
+    A = np.eye(n) - gains @ C
+    return symmetric_part(A @ covs @ np.swapaxes(A, -1, -2) + gains @ R @ np.swapaxes(gains, -1, -2))
+
+
+def linear_update_batch(
+    means: np.ndarray,
+    covs: np.ndarray,
+    C: np.ndarray,
+    R: np.ndarray,
+    y: np.ndarray,
+    *,
+    covariance_form: CovarianceForm = "joseph",
+    name: str = "innovation covariance C P_i C^T + R",
+    indexed: bool = True,
+) -> LinearUpdateBatch:
+    """Kalman update of every component at once (validated arrays in, no checks here).
+
+    Raises
+    ------
+    ValueError
+        If an innovation covariance is not positive definite (the message
+        names the component).
+    """
+    S = innovation_covariance(covs, C, R)
+    L = cholesky_or_raise(S, name, indexed=indexed)  # positive-definiteness check and log det
+    CP = C @ covs  # (M, m, n)
+    nu = y - means @ C.T  # (M, m)
+    # One batched solve gives S_i^{-1} C P_i (= K_i^T, S_i symmetric) and S_i^{-1} nu_i together.
+    X = np.linalg.solve(S, np.concatenate([CP, nu[..., None]], axis=-1))
+    gains = np.swapaxes(X[..., :-1], -1, -2)
+    m = C.shape[0]
+    maha = np.einsum("ij,ij->i", nu, X[..., -1])
+    loglik = -0.5 * (maha + chol_logdet(L) + m * _LOG_2PI)
+    post_means = means + np.einsum("ijk,ik->ij", gains, nu)
+    if covariance_form == "joseph":
+        post_covs = joseph_covariance(covs, gains, C, R)
+    elif covariance_form == "standard":
+        post_covs = symmetric_part(covs - gains @ CP)
+    else:
+        raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
+    return LinearUpdateBatch(gains, nu, S, loglik, post_means, post_covs)
+
+
+@dataclass(frozen=True)
+class KalmanStep:
+    """The result of a Kalman update with its intermediate quantities."""
+
+    posterior: Gaussian  #: the posterior N(x^+, P^+)
+    gain: np.ndarray  #: Kalman gain K (n, m), the paper's H*
+    innovation: np.ndarray  #: y - C x (m,)
+    innovation_cov: np.ndarray  #: S = C P C^T + R (m, m)
+    log_likelihood: float  #: log N(y; C x, S)
+
+
+def _check_pair(prior: Gaussian, meas: LinearMeasurement) -> None:
+    if not isinstance(prior, Gaussian):
+        raise ValueError(f"prior must be a Gaussian; got {type(prior).__name__}")
+    if not isinstance(meas, LinearMeasurement):
+        raise ValueError(f"meas must be a LinearMeasurement; got {type(meas).__name__}")
+    meas.check_state_dim(prior.dim)
+
+
+def kalman_step(
+    prior: Gaussian, meas: LinearMeasurement, y, *, covariance_form: CovarianceForm = "joseph"
+) -> KalmanStep:
+    """Kalman update returning the posterior, gain, innovation, its covariance and log-likelihood.
+
+    Parameters
+    ----------
+    prior : Gaussian
+    meas : LinearMeasurement
+    y : array-like (m,)
+    covariance_form : {"joseph", "standard"}
+        ``"joseph"`` (default) evaluates :math:`(I-KC)P(I-KC)^T + KRK^T`, which
+        stays PSD under round-off; ``"standard"`` evaluates the paper's
+        eq. (sigmae+), :math:`P - K C P`.
+    """
+    _check_pair(prior, meas)
+    yv = meas.check_y(y)
+    b = linear_update_batch(
+        prior.mean[None],
+        prior.cov[None],
+        meas.C,
+        meas.R,
+        yv,
+        covariance_form=covariance_form,
+        name="innovation covariance C P C^T + R",
+        indexed=False,
+    )
+    post = Gaussian._trusted(b.means[0], b.covs[0])
+    return KalmanStep(post, b.gains[0], b.innovations[0], b.innovation_covs[0], float(b.log_likelihoods[0]))
+
+
+def kalman_update(
+    prior: Gaussian, meas: LinearMeasurement, y, *, covariance_form: CovarianceForm = "joseph"
+) -> Gaussian:
+    r"""Posterior of the Kalman update, the paper's eqs. (update) and (sigmae+).
+
+    .. math:: x^+ = x + K(y - Cx), \quad P^+ = (I - KC) P (I - KC)^T + K R K^T,
+              \quad K = P C^T (C P C^T + R)^{-1}.
+
+    Raises
+    ------
+    ValueError
+        On mismatched dimensions, a non-finite ``y``, or an innovation
+        covariance that is not positive definite.
+    """
+    return kalman_step(prior, meas, y, covariance_form=covariance_form).posterior
+
+
+def kalman_gain(prior: Gaussian, meas: LinearMeasurement) -> np.ndarray:
+    r"""Kalman gain :math:`K = P C^T (C P C^T + R)^{-1}`, the paper's eq. (H); shape (n, m)."""
+    _check_pair(prior, meas)
+    S = innovation_covariance(prior.cov[None], meas.C, meas.R)
+    L = cholesky_or_raise(S, "innovation covariance C P C^T + R", indexed=False)
+    return chol_solve(L, (meas.C @ prior.cov)[None])[0].T
+
+
+def gain_update(prior: Gaussian, meas: LinearMeasurement, y, H) -> Gaussian:
+    r"""Posterior for an arbitrary gain :math:`H` (with :math:`G = I - HC`).
+
+    .. math:: x^+ = x + H (y - C x), \quad P^+ = (I - HC) P (I - HC)^T + H R H^T.
+
+    This is the posterior-error covariance of the linear map for any ``H``
+    (the bracket of the paper's eq. (costi2)); with the Kalman gain it equals
+    :func:`kalman_update`.
+    """
+    _check_pair(prior, meas)
+    yv = meas.check_y(y)
+    Hm = check_array(H, "H", shape=(meas.dim_state, meas.dim_meas))
+    mean = prior.mean + Hm @ (yv - meas.C @ prior.mean)
+    cov = joseph_covariance(prior.cov[None], Hm[None], meas.C, meas.R)[0]
+    return Gaussian._trusted(mean, cov)

@@ -1,0 +1,124 @@
+r"""The paper's W2 objectives as plain NumPy functions.
+
+For the linear map :math:`x^+ = G x^- + H y` with :math:`y = Cx + n` the
+posterior error is :math:`e^+ = A\,(x^-, e^-, n)` with
+:math:`A = [\,G + HC - I,\; -(HC - I),\; H\,]`, so (eq. (cost))
+
+.. math:: W_2^2(p_{e^+}, \delta_0) = E\|e^+\|^2 = \mathrm{tr}(A\,S\,A^T),
+
+where :math:`S` is the joint second-moment matrix of :math:`(x^-, e^-, n)`:
+
+.. math::
+
+    S = \begin{bmatrix} E[x^- x^{-T}] & E[x^- e^{-T}] & 0 \\
+                        E[e^- x^{-T}] & P & 0 \\ 0 & 0 & R \end{bmatrix},
+    \qquad E[x^- x^{-T}] = \bar x \bar x^T + \Sigma_{x^-}.
+
+Here :math:`\bar x` is the prior mean (the estimate), :math:`\Sigma_{x^-}` the
+spread of the estimate over realizations (zero when the estimate is known at
+update time), :math:`P` the prior error covariance, and
+:math:`E[x^- e^{-T}]` the cross moment, zero under the orthogonality
+condition (eq. (Exe2)).  The noise is independent of both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validation import check_array, check_covariance, check_weights
+from .distributions import Gaussian, GaussianMixture
+from .kalman import joseph_covariance
+from .measurement import LinearMeasurement
+
+
+def joint_second_moment(
+    prior: Gaussian, meas: LinearMeasurement, *, estimate_cov=None, cross_moment=None
+) -> np.ndarray:
+    r"""Second-moment matrix :math:`S` of :math:`(x^-, e^-, n)`, shape (2n + m, 2n + m).
+
+    Parameters
+    ----------
+    prior : Gaussian
+        Mean :math:`\bar x` (the prior estimate) and error covariance :math:`P`.
+    meas : LinearMeasurement
+    estimate_cov : array-like (n, n), optional
+        :math:`\Sigma_{x^-}`, the covariance of the estimate over realizations;
+        zero by default.
+    cross_moment : array-like (n, n), optional
+        :math:`E[x^- e^{-T}]`; zero by default (the paper's orthogonality condition).
+
+    Raises
+    ------
+    ValueError
+        If an input is malformed, or if the blocks do not form a PSD matrix
+        (a cross moment too large for the given moments).
+    """
+    n, m = prior.dim, meas.dim_meas
+    meas.check_state_dim(n)
+    Sxx = np.outer(prior.mean, prior.mean)
+    if estimate_cov is not None:
+        Sxx = Sxx + check_covariance(estimate_cov, "estimate_cov", dim=n)
+    X = np.zeros((n, n)) if cross_moment is None else check_array(cross_moment, "cross_moment", shape=(n, n))
+    S = np.zeros((2 * n + m, 2 * n + m))
+    S[:n, :n] = Sxx
+    S[:n, n : 2 * n] = X
+    S[n : 2 * n, :n] = X.T
+    S[n : 2 * n, n : 2 * n] = prior.cov
+    S[2 * n :, 2 * n :] = meas.R
+    try:
+        check_covariance(S, "joint second moment S")
+    except ValueError as exc:
+        raise ValueError(
+            f"cross_moment is inconsistent with the other moments: {exc} "
+            "(the matrix [[E x x^T, X], [X^T, P]] must be PSD)"
+        ) from None
+    return S
+
+
+def error_map(G: np.ndarray, H: np.ndarray, C: np.ndarray) -> np.ndarray:
+    r""":math:`A = [\,G + HC - I,\; -(HC - I),\; H\,]`, shape (n, 2n + m)."""
+    n = G.shape[0]
+    HC = H @ C
+    return np.hstack([G + HC - np.eye(n), np.eye(n) - HC, H])
+
+
+def w2_squared_linear_map(G, H, meas: LinearMeasurement, S: np.ndarray) -> float:
+    r"""The objective of Theorem 1, eq. (cost): :math:`\mathrm{tr}(A S A^T)`."""
+    n, m = meas.dim_state, meas.dim_meas
+    Gm = check_array(G, "G", shape=(n, n))
+    Hm = check_array(H, "H", shape=(n, m))
+    A = error_map(Gm, Hm, meas.C)
+    return float(np.trace(A @ S @ A.T))
+
+
+def component_costs(gains: np.ndarray, covs: np.ndarray, meas: LinearMeasurement) -> np.ndarray:
+    r"""Per-component costs of eq. (costi2): :math:`J_i = \mathrm{tr}\{(H_iC - I)P_i(H_iC - I)^T + H_iRH_i^T\}`.
+
+    Batched: gains (M, n, m), covs (M, n, n) -> (M,).  :math:`J_i` is the trace
+    of the Joseph-form posterior covariance for gain :math:`H_i`.
+    """
+    return np.trace(joseph_covariance(covs, gains, meas.C, meas.R), axis1=1, axis2=2)
+
+
+def ngsf_objective(gains, weights, prior_mixture: GaussianMixture, meas: LinearMeasurement) -> float:
+    r"""The nGSF objective, eq. (costmod): :math:`\sum_i \lambda_i J_i(H_i)`.
+
+    Parameters
+    ----------
+    gains : array-like (M, n, m)
+    weights : array-like (M,)
+        Non-negative, summing to one.
+    """
+    M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
+    meas.check_state_dim(n, "prior_mixture")
+    H = check_array(gains, "gains", shape=(M, n, m))
+    lam = check_weights(weights, "weights", size=M)
+    return float(lam @ component_costs(H, prior_mixture.covs, meas))
+
+
+def gsf_bound_objective(gains, prior_mixture: GaussianMixture, meas: LinearMeasurement) -> float:
+    r"""The convex upper bound of eq. (ubound) with :math:`G_i = I - H_iC`: :math:`\sum_i J_i(H_i)`."""
+    M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
+    meas.check_state_dim(n, "prior_mixture")
+    H = check_array(gains, "gains", shape=(M, n, m))
+    return float(np.sum(component_costs(H, prior_mixture.covs, meas)))

@@ -1,0 +1,112 @@
+r"""2-Wasserstein distances between Gaussians and to a Dirac.
+
+Between Gaussians (the paper's Proposition 1, eq. (wassdef), Bures form):
+
+.. math::
+
+    W_2^2(\mathcal N(m_1, A), \mathcal N(m_2, B))
+    = \|m_1 - m_2\|^2 + \mathrm{tr}\,A + \mathrm{tr}\,B
+      - 2\,\mathrm{tr}\,(A^{1/2} B A^{1/2})^{1/2}.
+
+The cross term is evaluated as the nuclear norm
+:math:`\mathrm{tr}(A^{1/2} B A^{1/2})^{1/2} = \|A^{1/2} B^{1/2}\|_*` (the
+singular values of :math:`A^{1/2}B^{1/2}` are the square roots of the
+eigenvalues of :math:`A^{1/2} B A^{1/2}`), with eigen-decomposition square
+roots, so rank-deficient covariances give finite, correct distances.
+
+To a Dirac at :math:`p` (Corollary 1, eq. (W_dirac); Proposition 3 for a
+mixture, eq. (MoGW)) the only coupling is the product one, so
+
+.. math::
+
+    W_2^2(\mu, \delta_p) = E_\mu \|X - p\|^2
+    = \sum_i \lambda_i \left(\|x_i - p\|^2 + \mathrm{tr}\,P_i\right).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validation import check_array, check_weights
+from .distributions import Gaussian, GaussianMixture
+from .linalg import psd_sqrt
+
+
+def bures_w2_squared(m1: np.ndarray, A: np.ndarray, m2: np.ndarray, B: np.ndarray) -> np.ndarray:
+    r"""Squared Bures-Wasserstein distance, batched over leading axes (validated arrays).
+
+    Parameters
+    ----------
+    m1, m2 : ndarray (..., n)
+    A, B : ndarray (..., n, n)
+        Symmetric PSD.
+
+    Returns
+    -------
+    ndarray (...)
+        :math:`W_2^2`, clipped at zero against round-off.
+    """
+    cross = np.linalg.svd(psd_sqrt(A) @ psd_sqrt(B), compute_uv=False).sum(axis=-1)
+    tr = np.trace(A, axis1=-2, axis2=-1) + np.trace(B, axis1=-2, axis2=-1) - 2.0 * cross
+    return np.sum((m1 - m2) ** 2, axis=-1) + np.clip(tr, 0.0, None)
+
+
+def w2_gaussian(a: Gaussian, b: Gaussian) -> float:
+    r"""2-Wasserstein distance (not squared) between two Gaussians, eq. (wassdef).
+
+    Finite and correct for singular (rank-deficient) PSD covariances.
+
+    Raises
+    ------
+    ValueError
+        If the arguments are not Gaussians of the same dimension.
+    """
+    for name, g in (("a", a), ("b", b)):
+        if not isinstance(g, Gaussian):
+            raise ValueError(f"{name} must be a Gaussian; got {type(g).__name__}")
+    if a.dim != b.dim:
+        raise ValueError(f"a and b must have the same dimension; got {a.dim} and {b.dim}")
+    return float(np.sqrt(bures_w2_squared(a.mean, a.cov, b.mean, b.cov)))
+
+
+def w2_to_dirac(dist, point=None, *, sample_weights=None) -> float:
+    r"""2-Wasserstein distance from ``dist`` to the Dirac at ``point`` (origin by default).
+
+    Parameters
+    ----------
+    dist : Gaussian, GaussianMixture or array-like (n_samples, n)
+        A Gaussian (eq. (W_dirac)), a mixture (eq. (MoGW),
+        :math:`\sum_i \lambda_i W_i^2`) or an empirical distribution given
+        by samples.
+    point : array-like (n,), optional
+        Location of the Dirac; the origin if omitted.
+    sample_weights : array-like (n_samples,), optional
+        Weights of the samples (non-negative, summing to one); uniform if
+        omitted.  Only for sample input.
+
+    Returns
+    -------
+    float
+        :math:`W_2 = (E\|X - p\|^2)^{1/2}`.
+    """
+    if isinstance(dist, Gaussian):
+        means, covs, w = dist.mean[None], dist.cov[None], np.ones(1)
+    elif isinstance(dist, GaussianMixture):
+        means, covs, w = dist.means, dist.covs, dist.weights
+    else:
+        x = check_array(dist, "dist", ndim=2)
+        if x.shape[0] == 0:
+            raise ValueError("dist must hold at least one sample; got shape (0, n)")
+        n = x.shape[1]
+        if sample_weights is None:
+            w = np.full(x.shape[0], 1.0 / x.shape[0])
+        else:
+            w = check_weights(sample_weights, "sample_weights", size=x.shape[0])
+        p = np.zeros(n) if point is None else check_array(point, "point", shape=(n,))
+        return float(np.sqrt(w @ np.sum((x - p) ** 2, axis=1)))
+    if sample_weights is not None:
+        raise ValueError("sample_weights applies to sample input only, not to a Gaussian or a mixture")
+    n = means.shape[1]
+    p = np.zeros(n) if point is None else check_array(point, "point", shape=(n,))
+    per_component = np.sum((means - p) ** 2, axis=1) + np.trace(covs, axis1=1, axis2=2)
+    return float(np.sqrt(w @ per_component))
