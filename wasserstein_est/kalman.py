@@ -163,12 +163,19 @@ def kalman_update(
     return kalman_step(prior, meas, y, covariance_form=covariance_form).posterior
 
 
+def kalman_gains(
+    covs: np.ndarray, C: np.ndarray, R: np.ndarray, *, name: str = "innovation covariance C P_i C^T + R"
+) -> np.ndarray:
+    r"""Batched Kalman gains :math:`H_i = P_i C^T (C P_i C^T + R)^{-1}`, eqs. (H), (Hi); (M, n, n) -> (M, n, m)."""
+    S = innovation_covariance(covs, C, R)
+    L = cholesky_or_raise(S, name, indexed=covs.shape[0] > 1)
+    return np.swapaxes(chol_solve(L, C @ covs), -1, -2)
+
+
 def kalman_gain(prior: Gaussian, meas: LinearMeasurement) -> np.ndarray:
     r"""Kalman gain :math:`K = P C^T (C P C^T + R)^{-1}`, the paper's eq. (H); shape (n, m)."""
     _check_pair(prior, meas)
-    S = innovation_covariance(prior.cov[None], meas.C, meas.R)
-    L = cholesky_or_raise(S, "innovation covariance C P C^T + R", indexed=False)
-    return chol_solve(L, (meas.C @ prior.cov)[None])[0].T
+    return kalman_gains(prior.cov[None], meas.C, meas.R, name="innovation covariance C P C^T + R")[0]
 
 
 def gain_update(prior: Gaussian, meas: LinearMeasurement, y, H) -> Gaussian:

@@ -14,11 +14,17 @@ where :math:`S` is the joint second-moment matrix of :math:`(x^-, e^-, n)`:
                         E[e^- x^{-T}] & P & 0 \\ 0 & 0 & R \end{bmatrix},
     \qquad E[x^- x^{-T}] = \bar x \bar x^T + \Sigma_{x^-}.
 
-Here :math:`\bar x` is the prior mean (the estimate), :math:`\Sigma_{x^-}` the
-spread of the estimate over realizations (zero when the estimate is known at
-update time), :math:`P` the prior error covariance, and
+Here :math:`\bar x` is the prior mean, :math:`\Sigma_{x^-}` the covariance
+of the random variable :math:`x^-`, :math:`P` the prior error covariance, and
 :math:`E[x^- e^{-T}]` the cross moment, zero under the orthogonality
 condition (eq. (Exe2)).  The noise is independent of both.
+
+The paper takes :math:`x^-` to be distributed as the prior,
+:math:`x^- \sim \mathcal N(\bar x, P)` (and, for a mixture, the latent
+:math:`z_i^- \sim \mathcal N(x_i, P_i)`), so by default
+:math:`\Sigma_{x^-} = P`.  Then :math:`E[x^- x^{-T}]` is positive definite and
+:math:`G` is identifiable; with :math:`\Sigma_{x^-} = 0` the objective sees
+:math:`G` only through :math:`G \bar x`.
 """
 
 from __future__ import annotations
@@ -42,8 +48,9 @@ def joint_second_moment(
         Mean :math:`\bar x` (the prior estimate) and error covariance :math:`P`.
     meas : LinearMeasurement
     estimate_cov : array-like (n, n), optional
-        :math:`\Sigma_{x^-}`, the covariance of the estimate over realizations;
-        zero by default.
+        :math:`\Sigma_{x^-}`, the covariance of :math:`x^-`; the prior
+        covariance :math:`P` by default (the paper's reading).  Pass zeros
+        for an estimate known exactly at update time.
     cross_moment : array-like (n, n), optional
         :math:`E[x^- e^{-T}]`; zero by default (the paper's orthogonality condition).
 
@@ -55,9 +62,8 @@ def joint_second_moment(
     """
     n, m = prior.dim, meas.dim_meas
     meas.check_state_dim(n)
-    Sxx = np.outer(prior.mean, prior.mean)
-    if estimate_cov is not None:
-        Sxx = Sxx + check_covariance(estimate_cov, "estimate_cov", dim=n)
+    spread = prior.cov if estimate_cov is None else check_covariance(estimate_cov, "estimate_cov", dim=n)
+    Sxx = np.outer(prior.mean, prior.mean) + spread
     X = np.zeros((n, n)) if cross_moment is None else check_array(cross_moment, "cross_moment", shape=(n, n))
     S = np.zeros((2 * n + m, 2 * n + m))
     S[:n, :n] = Sxx

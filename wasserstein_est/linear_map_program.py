@@ -1,0 +1,285 @@
+r"""Theorems 1 and 2 as convex programs in cvxpy, solved by Clarabel by default.
+
+Each component :math:`i` contributes the W2 cost of its linear map
+(eq. (cost), eq. (eim)):
+
+.. math::
+
+    J_i(G_i, H_i) = \mathrm{tr}(A_i S_i A_i^T) = \|A_i F_i\|_F^2, \qquad
+    A_i = [\,G_i + H_iC - I,\; -(H_iC - I),\; H_i\,], \quad F_i F_i^T = S_i,
+
+with :math:`F_i` an eigendecomposition factor of the joint second moment
+:math:`S_i` (so a singular :math:`S_i` works).  Writing
+:math:`A_i F_i = G_i (E_1F_i) + H_i (E_2F_i) + (DF_i)` with
+:math:`E_1 = [I, 0, 0]`, :math:`E_2 = [C, -C, I]`, :math:`D = [-I, I, 0]`,
+the three products are precomputed in NumPy and enter as ``cp.Parameter``\ s,
+so the problem is DPP: it is compiled once per shape ``(M, n, m)`` and new
+data only re-solves.
+
+- ``M = 1``: Theorem 1, the Kalman filter as a W2 program (:func:`solve_kalman_w2`).
+- ``M > 1``: Theorem 2, the convex upper bound (ubound)/(rlxmin) summed over
+  components (:func:`solve_gsf_bound`); its minimizer is the per-component
+  Kalman gains (Hi), (Gi).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cvxpy as cp
+import numpy as np
+
+from .distributions import Gaussian, GaussianMixture
+from .gsf import _check_mixture_pair
+from .kalman import kalman_gains
+from .linalg import psd_factor
+from .measurement import LinearMeasurement
+from .objectives import error_map, joint_second_moment
+
+DEFAULT_SOLVER = "CLARABEL"
+
+#: Clarabel's tolerances for these confirmation programs.  The defaults (1e-8)
+#: leave gain errors of ~1e-5 on the ill-conditioned instances; 1e-11 brings
+#: every instance of problems/ to gain errors below 1e-7.
+CLARABEL_TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11, "tol_ktratio": 1e-9}
+
+#: Only a fully optimal status counts: SCS stopped after one iteration reports
+#: "optimal_inaccurate" with gain errors of order one.
+_OPTIMAL = {cp.OPTIMAL}
+
+
+class SolverFailedError(RuntimeError):
+    """A convex solver did not return an optimal solution; ``.status`` holds its status."""
+
+    def __init__(self, message: str, status: str):
+        super().__init__(message)
+        self.status = status
+
+
+class LinearMapW2Program:
+    r"""The DPP program :math:`\min \sum_i \|G_i P^{(1)}_i + H_i P^{(2)}_i + P^{(3)}_i\|_F^2`.
+
+    Build once per shape ``(M, n, m)``; :meth:`solve` sets the parameters and
+    re-solves without recompiling.
+    """
+
+    def __init__(self, M: int, n: int, m: int):
+        self.shape = (M, n, m)
+        N = 2 * n + m
+        self.G = [cp.Variable((n, n), name=f"G{i}") for i in range(M)]
+        self.H = [cp.Variable((n, m), name=f"H{i}") for i in range(M)]
+        self.P1 = [cp.Parameter((n, N), name=f"E1F{i}") for i in range(M)]
+        self.P2 = [cp.Parameter((m, N), name=f"E2F{i}") for i in range(M)]
+        self.P3 = [cp.Parameter((n, N), name=f"DF{i}") for i in range(M)]
+        terms = [
+            cp.sum_squares(self.G[i] @ self.P1[i] + self.H[i] @ self.P2[i] + self.P3[i]) for i in range(M)
+        ]
+        self.problem = cp.Problem(cp.Minimize(cp.sum(terms)))
+        if not self.problem.is_dpp():  # a programming error, not a user error
+            raise AssertionError("LinearMapW2Program must be DPP")
+        self.n_solves = 0
+
+    def set_data(self, factors: np.ndarray, C: np.ndarray) -> None:
+        """Set the parameters from factors ``F_i`` (M, N, N) and the measurement matrix."""
+        M, n, m = self.shape
+        for i in range(M):
+            F = factors[i]
+            Fx, Fe, Fn = F[:n], F[n : 2 * n], F[2 * n :]
+            self.P1[i].value = Fx
+            self.P2[i].value = C @ Fx - C @ Fe + Fn
+            self.P3[i].value = Fe - Fx
+
+    def solve(self, solver: str = DEFAULT_SOLVER, **solver_options) -> dict:
+        """Solve with the current data; returns status, objective, gains and timings."""
+        opts = dict(CLARABEL_TIGHT) if solver == "CLARABEL" and not solver_options else dict(solver_options)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                self.problem.solve(solver=solver, **opts)
+            except cp.error.SolverError as exc:
+                raise SolverFailedError(f"solver {solver} failed: {exc}", "solver_error") from None
+        wall = time.perf_counter() - t0
+        status = self.problem.status
+        if status not in _OPTIMAL:
+            # cvxpy's "solution may be inaccurate" warning is subsumed by this error
+            raise SolverFailedError(f"solver {solver} returned status {status!r}", str(status))
+        for w in caught:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        stats = self.problem.solver_stats
+        solve_time = float(stats.solve_time) if stats and stats.solve_time is not None else float("nan")
+        self.n_solves += 1
+        return {
+            "status": str(status),
+            "objective": float(self.problem.value),
+            "G": np.stack([g.value for g in self.G]),
+            "H": np.stack([h.value for h in self.H]),
+            "solve_time": solve_time,
+            "compile_time": max(wall - solve_time, 0.0) if np.isfinite(solve_time) else wall,
+            "iterations": getattr(stats, "num_iters", None),
+        }
+
+
+@lru_cache(maxsize=32)
+def _cached_program(M: int, n: int, m: int) -> LinearMapW2Program:
+    return LinearMapW2Program(M, n, m)
+
+
+def get_program(M: int, n: int, m: int, *, rebuild: bool = False) -> LinearMapW2Program:
+    """The program for shape (M, n, m), built once and cached (``rebuild=True`` builds a fresh one)."""
+    return LinearMapW2Program(M, n, m) if rebuild else _cached_program(M, n, m)
+
+
+@dataclass(frozen=True)
+class LinearMapResult:
+    """Solution of a W2 linear-map program (Theorem 1 or the Theorem 2 bound)."""
+
+    G: np.ndarray  #: (M, n, n) for the bound, (n, n) for Kalman
+    H: np.ndarray  #: (M, n, m) for the bound, (n, m) for Kalman
+    objective: float  #: the program's optimum, W2^2 (summed over components for the bound)
+    status: str  #: the solver's status
+    solver: str
+    compile_time: float  #: seconds spent in cvxpy (canonicalization; small on DPP re-solves)
+    solve_time: float  #: seconds reported by the solver
+    reference_objective: float | None = None  #: closed-form objective, where the closed form applies
+    objective_gap: float | None = None  #: objective - reference_objective
+    gain_error: float | None = None  #: max |gain - closed-form gain| over G and H
+    extras: dict = field(default_factory=dict)
+
+
+def kalman_maps_closed_form(covs: np.ndarray, C: np.ndarray, R: np.ndarray):
+    """Per-component closed-form maps (eqs. (Hi), (Gi)): G_i = I - H_i C (M, n, n) and H_i (M, n, m)."""
+    H = kalman_gains(covs, C, R)
+    return np.eye(covs.shape[-1]) - H @ C, H
+
+
+def normal_equations_gains(S: np.ndarray, C: np.ndarray):
+    r"""Best linear map for a general second moment ``S`` (any cross moment), by the normal equations.
+
+    With :math:`\Theta = [G\; H]`, :math:`E = [E_1; E_2]` the stationarity of
+    :math:`\mathrm{tr}((\Theta E + D) S (\Theta E + D)^T)` is
+    :math:`\Theta (E S E^T) = -D S E^T`, solved by least squares (minimum-norm
+    when :math:`E S E^T` is singular).  An independent NumPy reference for the
+    program when the paper's closed form does not apply.
+    """
+    m, n = C.shape
+    E1 = np.hstack([np.eye(n), np.zeros((n, n + m))])
+    E2 = np.hstack([C, -C, np.eye(m)])
+    D = np.hstack([-np.eye(n), np.eye(n), np.zeros((n, m))])
+    E = np.vstack([E1, E2])
+    lhs = E @ S @ E.T
+    rhs = -(D @ S @ E.T)
+    theta = np.linalg.lstsq(lhs, rhs.T, rcond=None)[0].T  # theta lhs = rhs, lhs symmetric
+    return theta[:, :n], theta[:, n:]
+
+
+def _objective(G, H, C, S) -> float:
+    A = error_map(G, H, C)
+    return float(np.trace(A @ S @ A.T))
+
+
+def _result(out: dict, G, H, G_ref, H_ref, ref_obj: float, solver: str, extras: dict) -> LinearMapResult:
+    return LinearMapResult(
+        G=G,
+        H=H,
+        objective=out["objective"],
+        status=out["status"],
+        solver=solver,
+        compile_time=out["compile_time"],
+        solve_time=out["solve_time"],
+        reference_objective=ref_obj,
+        objective_gap=out["objective"] - ref_obj,
+        gain_error=float(max(np.max(np.abs(G - G_ref)), np.max(np.abs(H - H_ref)))),
+        extras={**extras, "iterations": out["iterations"]},
+    )
+
+
+def solve_kalman_w2(
+    prior: Gaussian,
+    meas: LinearMeasurement,
+    *,
+    estimate_cov=None,
+    cross_moment=None,
+    solver: str = DEFAULT_SOLVER,
+    rebuild: bool = False,
+    **solver_options,
+) -> LinearMapResult:
+    r"""Theorem 1 as a program: :math:`\min_{G,H} \mathrm{tr}(A S A^T)` (eq. (cost)).
+
+    Parameters
+    ----------
+    prior : Gaussian
+        Prior mean and error covariance.
+    meas : LinearMeasurement
+    estimate_cov, cross_moment : array-like (n, n), optional
+        See :func:`~wasserstein_est.objectives.joint_second_moment`.  With a
+        non-zero ``cross_moment`` the paper's closed form no longer applies;
+        the program still returns the best linear map, and the reference is
+        the normal equations (:func:`normal_equations_gains`).
+    solver : str
+        Any installed cvxpy solver name; Clarabel by default (with the tight
+        tolerances :data:`CLARABEL_TIGHT` unless ``solver_options`` are given).
+    rebuild : bool
+        Build a fresh problem instead of re-using the cached, compiled one.
+
+    Returns
+    -------
+    LinearMapResult
+        ``reference_objective``, ``objective_gap`` and ``gain_error`` compare
+        with the closed form (eqs. (H), (G)) when ``cross_moment`` is zero
+        and with the normal equations otherwise (``extras["reference"]``).
+
+    Raises
+    ------
+    SolverFailedError
+        If the solver errors or returns a non-optimal status.
+    """
+    S = joint_second_moment(prior, meas, estimate_cov=estimate_cov, cross_moment=cross_moment)
+    n, m = prior.dim, meas.dim_meas
+    prog = get_program(1, n, m, rebuild=rebuild)
+    prog.set_data(psd_factor(S)[None], meas.C)
+    out = prog.solve(solver, **solver_options)
+    orthogonal = cross_moment is None or not np.any(np.asarray(cross_moment, dtype=float))
+    if orthogonal:
+        G_ref, H_ref = (a[0] for a in kalman_maps_closed_form(prior.cov[None], meas.C, meas.R))
+        ref_name = "closed form, eqs. (H), (G)"
+    else:
+        G_ref, H_ref = normal_equations_gains(S, meas.C)
+        ref_name = "normal equations"
+    ref_obj = _objective(G_ref, H_ref, meas.C, S)
+    extras = {"reference": ref_name, "G_reference": G_ref, "H_reference": H_ref}
+    return _result(out, out["G"][0], out["H"][0], G_ref, H_ref, ref_obj, solver, extras)
+
+
+def solve_gsf_bound(
+    prior_mixture: GaussianMixture,
+    meas: LinearMeasurement,
+    *,
+    solver: str = DEFAULT_SOLVER,
+    rebuild: bool = False,
+    **solver_options,
+) -> LinearMapResult:
+    r"""Theorem 2's convex bound as one program: :math:`\min \sum_i \mathrm{tr}(A_i S_i A_i^T)`.
+
+    Each component's joint second moment uses the latent variable
+    :math:`z_i^- \sim \mathcal N(x_i, P_i)` and the orthogonality condition
+    (eq. (Exe3)).  The minimizer is the per-component Kalman gains,
+    eqs. (Hi), (Gi); the result compares with them.
+
+    Raises
+    ------
+    SolverFailedError
+        If the solver errors or returns a non-optimal status.
+    """
+    _check_mixture_pair(prior_mixture, meas)
+    M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
+    S = np.stack([joint_second_moment(prior_mixture.component(i), meas) for i in range(M)])
+    prog = get_program(M, n, m, rebuild=rebuild)
+    prog.set_data(psd_factor(S), meas.C)
+    out = prog.solve(solver, **solver_options)
+    G_ref, H_ref = kalman_maps_closed_form(prior_mixture.covs, meas.C, meas.R)
+    ref_obj = float(sum(_objective(G_ref[i], H_ref[i], meas.C, S[i]) for i in range(M)))
+    return _result(out, out["G"], out["H"], G_ref, H_ref, ref_obj, solver, {"reference": "closed form, eqs. (Hi), (Gi)"})
