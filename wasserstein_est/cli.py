@@ -45,6 +45,54 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _parse_x0(text: str) -> tuple[float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--x0 must be two numbers like 0,0; got {text!r}") from None
+    if len(vals) != 2:
+        raise argparse.ArgumentTypeError(f"--x0 must be two numbers like 0,0; got {text!r}")
+    return vals
+
+
+def _cmd_duffing(args) -> int:
+    from .campaign import CampaignError, run_campaign
+    from .duffing_experiment import DuffingConfig
+    from .duffing_report import FIGURES, format_summary, write_outputs
+
+    try:
+        config = DuffingConfig(
+            steps=args.steps, dt=args.dt, x0=args.x0, particles=args.particles, components=args.components,
+            measure=args.measure, noise_var=args.noise_var, filters=tuple(args.filters.split(",")), rho=args.rho,
+            pf_particles=args.pf_particles, seed=args.seed,
+        )
+    except ValueError as exc:
+        print(f"wasserstein-est duffing: {exc}", file=sys.stderr)
+        return 2
+    bar = None
+    progress = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        per_trial = args.workers == 1 and args.scheduler is None
+        total = args.trials * config.steps * len(config.filters) if per_trial else args.trials
+        bar = tqdm(total=total, desc="steps" if per_trial else "trials", file=sys.stderr, leave=False)
+        progress = bar.update
+    try:
+        records = run_campaign(config, args.out, trials=args.trials, workers=args.workers,
+                               scheduler=args.scheduler, resume=args.resume, progress=progress)
+    except CampaignError as exc:
+        print(f"wasserstein-est duffing: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = write_outputs(records, config, args.out)
+    print(format_summary(summary))
+    print(f"results in {args.out}: config.json, trials.jsonl, metrics.csv, summary.json, {', '.join(FIGURES)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wasserstein-est",
@@ -63,6 +111,43 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--csv", default=None, help="also write the table as CSV to this file")
     cmp_.add_argument("--quiet", action="store_true", help="no progress bar")
     cmp_.set_defaults(func=_cmd_compare)
+
+    from .duffing_experiment import DuffingConfig
+    from .duffing_filters import FILTER_NAMES
+
+    d = DuffingConfig()
+    duf = sub.add_parser(
+        "duffing",
+        help="the paper's Duffing experiment: GSF, nGSF, nGSF with trust region, particle filter, UKF",
+        description="Reproduce the paper's Section IV example end to end and evaluate every filter against the "
+        "truth. Writes config.json, trials.jsonl, metrics.csv, summary.json and PNG figures to --out.",
+    )
+    duf.add_argument("--out", default="results/duffing", help="results folder (default: results/duffing)")
+    duf.add_argument("--steps", type=int, default=d.steps, help=f"measurement updates (default {d.steps}: 10 s)")
+    duf.add_argument("--dt", type=float, default=d.dt, help=f"sample time in seconds (default {d.dt})")
+    duf.add_argument("--x0", type=_parse_x0, default=d.x0, help="nominal initial state x1,x2 (default 0,0); "
+                     "the prior is N(x0, I) and each trial's truth is drawn from it")
+    duf.add_argument("--particles", type=int, default=d.particles,
+                     help=f"cloud size of the mixture filters (default {d.particles})")
+    duf.add_argument("--components", type=int, default=d.components,
+                     help=f"mixture components (default {d.components})")
+    duf.add_argument("--measure", choices=["full", "position"], default=d.measure,
+                     help="full: y = x + v (default); position: y = x1 + v")
+    duf.add_argument("--noise-var", type=float, default=d.noise_var,
+                     help=f"measurement noise variance (default {d.noise_var})")
+    duf.add_argument("--filters", default=",".join(FILTER_NAMES),
+                     help=f"comma-separated subset of {','.join(FILTER_NAMES)} (default: all)")
+    duf.add_argument("--rho", type=float, default=d.rho,
+                     help=f"trust region of ngsf_tr: KL(lam || lam_GSF) <= rho (default {d.rho})")
+    duf.add_argument("--pf-particles", type=int, default=d.pf_particles,
+                     help=f"particles of the particle filter (default {d.pf_particles})")
+    duf.add_argument("--trials", type=int, default=1, help="independent Monte Carlo trials (default 1)")
+    duf.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    duf.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://host:port")
+    duf.add_argument("--seed", type=int, default=d.seed, help=f"campaign seed (default {d.seed})")
+    duf.add_argument("--resume", action="store_true", help="continue the campaign in --out")
+    duf.add_argument("--quiet", action="store_true", help="no progress bar")
+    duf.set_defaults(func=_cmd_duffing)
     return parser
 
 

@@ -1,0 +1,192 @@
+r"""The paper's Section IV experiment: one trial of every filter on the Duffing oscillator.
+
+A trial draws the true initial state from :math:`\mathcal N(x_0, I)`,
+propagates it without process noise, and measures it every ``dt`` seconds
+with :math:`y = Cx + v`, :math:`v \sim \mathcal N(0, \sigma^2 I)`.  Every
+filter starts from the same prior :math:`\mathcal N(x_0, I)`, sees the same
+measurements, and keeps its own particles.  Per step and filter the trial
+records the error of the posterior mean against the truth, the posterior
+covariance, NEES :math:`e^T P^{-1} e`, the trace of :math:`P` (the paper's
+"error variance"), the squared W2 distance of the posterior to the Dirac at
+the truth (:math:`E\|X - x\|^2`), nGSF's solver status, and the time.
+
+Randomness: trial ``t`` of a campaign seeded ``seed`` uses the streams
+``SeedSequence(seed, spawn_key=(t,)).spawn(1 + len(FILTER_NAMES))``: stream 0
+for the truth and measurements, stream ``1 + k`` for filter ``FILTER_NAMES[k]``.
+The numbers are therefore the same whatever the worker count, the engine,
+or which subset of filters is run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .distributions import Gaussian
+from .duffing import DEFAULT_RK4_STEP, propagate
+from .duffing_filters import FILTER_NAMES, FilterFailure, make_filter
+from .measurement import LinearMeasurement
+
+MEASUREMENTS = ("full", "position")
+
+
+@dataclass(frozen=True)
+class DuffingConfig:
+    """Settings of the Duffing experiment (the defaults are the README's main job)."""
+
+    steps: int = 20  #: number of measurement updates (20 x 0.5 s = 10 s)
+    dt: float = 0.5  #: sample time, seconds (the paper's 0.5 s)
+    x0: tuple[float, float] = (0.0, 0.0)  #: nominal initial state; the prior is N(x0, I)
+    particles: int = 2000  #: cloud size of the mixture filters
+    components: int = 10  #: mixture components (the paper's 10)
+    measure: str = "full"  #: "full" (y = x + v) or "position" (y = x1 + v)
+    noise_var: float = 0.1  #: measurement noise variance (the paper's 0.1)
+    filters: tuple[str, ...] = FILTER_NAMES  #: which filters to run
+    rho: float = 0.1  #: trust-region radius of ngsf_tr, KL(lam || lam_GSF) <= rho
+    pf_particles: int = 2000  #: particles of the particle filter
+    rk4_step: float = DEFAULT_RK4_STEP  #: RK4 step of the propagation, seconds
+    seed: int = 0  #: campaign seed
+
+    def __post_init__(self):
+        _check_int("steps", self.steps, 1)
+        _check_int("particles", self.particles, 1)
+        _check_int("components", self.components, 1)
+        _check_int("pf_particles", self.pf_particles, 2)
+        _check_int("seed", self.seed, 0)
+        if self.components > self.particles:
+            raise ValueError(
+                f"components ({self.components}) must not exceed particles ({self.particles}): "
+                "a mixture cannot be fitted with more components than points"
+            )
+        for name in ("dt", "noise_var", "rk4_step"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number; got {v!r}")
+        if not (isinstance(self.rho, (int, float)) and math.isfinite(self.rho) and self.rho >= 0):
+            raise ValueError(f"rho must be a finite number >= 0; got {self.rho!r}")
+        if len(self.x0) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in self.x0):
+            raise ValueError(f"x0 must be two finite numbers; got {self.x0!r}")
+        if self.measure not in MEASUREMENTS:
+            raise ValueError(f"measure must be one of {', '.join(MEASUREMENTS)}; got {self.measure!r}")
+        if not self.filters:
+            raise ValueError("filters must name at least one filter")
+        unknown = [f for f in self.filters if f not in FILTER_NAMES]
+        if unknown:
+            raise ValueError(f"unknown filter(s) {', '.join(unknown)}; choose from {', '.join(FILTER_NAMES)}")
+        if len(set(self.filters)) != len(self.filters):
+            raise ValueError(f"filters must not repeat a name; got {', '.join(self.filters)}")
+
+    def measurement(self) -> LinearMeasurement:
+        C = np.eye(2) if self.measure == "full" else np.array([[1.0, 0.0]])
+        return LinearMeasurement(C, self.noise_var * np.eye(C.shape[0]))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["x0"], d["filters"] = list(self.x0), list(self.filters)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DuffingConfig":
+        d = dict(d)
+        d["x0"], d["filters"] = tuple(d["x0"]), tuple(d["filters"])
+        return cls(**d)
+
+
+def _check_int(name, v, lo):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}; got {v!r}")
+
+
+def trial_streams(seed: int, trial: int) -> list[np.random.Generator]:
+    """The independent random streams of one trial (see the module docstring)."""
+    ss = np.random.SeedSequence(seed, spawn_key=(trial,))
+    return [np.random.default_rng(s) for s in ss.spawn(1 + len(FILTER_NAMES))]
+
+
+def simulate_truth(config: DuffingConfig, rng: np.random.Generator):
+    """True states (steps + 1, 2) at t = 0, dt, ... and measurements (steps, m)."""
+    meas = config.measurement()
+    x = np.asarray(config.x0, float) + rng.standard_normal(2)
+    states = [x]
+    for _ in range(config.steps):
+        x = propagate(x, config.dt, step=config.rk4_step)
+        states.append(x)
+    states = np.array(states)
+    noise = rng.standard_normal((config.steps, meas.dim_meas)) * math.sqrt(config.noise_var)
+    return states, states[1:] @ meas.C.T + noise
+
+
+@dataclass
+class FilterTrace:
+    """Per-step record of one filter in one trial."""
+
+    means: list = field(default_factory=list)
+    covs: list = field(default_factory=list)
+    seconds: list = field(default_factory=list)
+    extras: list = field(default_factory=list)
+    failure: str | None = None
+    failed_at: int | None = None
+
+
+def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
+    """Run every configured filter on one trial; returns a JSON-serializable record.
+
+    A filter that fails records its failure (message and step) and stops;
+    the others go on.
+    """
+    streams = trial_streams(config.seed, trial)
+    states, ys = simulate_truth(config, streams[0])
+    meas = config.measurement()
+    prior = Gaussian(np.asarray(config.x0, float), np.eye(2))
+    record = {"trial": trial, "truth": states.tolist(), "measurements": ys.tolist(), "filters": {}}
+    for name in config.filters:
+        rng = streams[1 + FILTER_NAMES.index(name)]
+        flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
+                          n_components=config.components, rho=config.rho, pf_particles=config.pf_particles)
+        tr = FilterTrace()
+        flt.init(prior, rng)
+        for k in range(config.steps):
+            try:
+                est = flt.step(ys[k], rng)
+            except FilterFailure as exc:
+                tr.failure, tr.failed_at = str(exc), k
+                break
+            tr.means.append(est.mean.tolist())
+            tr.covs.append(est.cov.tolist())
+            tr.seconds.append(est.seconds)
+            tr.extras.append(est.extras)
+            if progress is not None:
+                progress(1)
+        if progress is not None and tr.failure is not None:
+            progress(config.steps - tr.failed_at)
+        record["filters"][name] = asdict(tr)
+    return record
+
+
+def step_metrics(record: dict) -> list[dict]:
+    """Per-step metric rows of one trial record (one row per filter and step)."""
+    truth = np.asarray(record["truth"])
+    rows = []
+    for name, tr in record["filters"].items():
+        for k, (m, P) in enumerate(zip(tr["means"], tr["covs"])):
+            m, P = np.asarray(m), np.asarray(P)
+            e = m - truth[k + 1]
+            try:
+                nees = float(e @ np.linalg.solve(P, e))
+            except np.linalg.LinAlgError:
+                nees = float("inf")
+            ex = tr["extras"][k]
+            rows.append({
+                "trial": record["trial"], "filter": name, "step": k + 1, "status": "ok",
+                "err_x1": float(e[0]), "err_x2": float(e[1]), "sq_err": float(e @ e), "nees": nees,
+                "trace_P": float(np.trace(P)), "w2sq_to_truth": float(np.trace(P) + e @ e),
+                "std_x1": float(np.sqrt(P[0, 0])), "std_x2": float(np.sqrt(P[1, 1])),
+                "ngsf_status": ex.get("ngsf_status", ""), "ngsf_objective": ex.get("ngsf_objective", ""),
+                "seconds": tr["seconds"][k],
+            })
+        if tr["failure"] is not None:
+            rows.append({"trial": record["trial"], "filter": name, "step": tr["failed_at"] + 1,
+                         "status": f"failed: {tr['failure']}"})
+    return rows

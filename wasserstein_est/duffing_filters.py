@@ -1,0 +1,176 @@
+r"""The filters compared in the Duffing experiment, behind one small interface.
+
+Each filter keeps its own belief and, per sample interval, propagates it
+through the Duffing dynamics and updates it with the measurement:
+
+- ``gsf``, ``ngsf``, ``ngsf_tr``: the paper's procedure.  Propagate a particle
+  cloud, fit a Gaussian mixture (scikit-learn ``GaussianMixture``), update it
+  (GSF, nGSF, or nGSF with the trust region ``KL <= rho``), and sample the
+  posterior mixture for the next cloud.
+- ``pf``: a regularized bootstrap particle filter (systematic resampling and a
+  Gaussian kernel jitter of Silverman bandwidth scaled by the weighted
+  covariance: the dynamics have no process noise, so plain resampling would
+  collapse the cloud).
+- ``ukf``: an unscented Kalman filter; the measurement is linear, so its
+  update is the Kalman update.
+
+Every ``step`` returns the posterior mean and covariance (moment-matched for
+mixtures) and filter-specific extras.  A filter that cannot continue raises
+:class:`FilterFailure`.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture as SkGaussianMixture
+
+from .distributions import Gaussian, GaussianMixture
+from .duffing import propagate
+from .gsf import gsf_update
+from .kalman import kalman_update
+from .measurement import LinearMeasurement
+from .ngsf import NGSFFallbackWarning, ngsf_update
+from .unscented import unscented_transform
+
+FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf")
+
+
+class FilterFailure(RuntimeError):
+    """A filter could not produce a posterior (e.g. a singular mixture fit)."""
+
+
+@dataclass
+class Estimate:
+    """One filter's posterior after one step."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    extras: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixture:
+    """Fit a full-covariance Gaussian mixture to a cloud with scikit-learn.
+
+    Raises
+    ------
+    FilterFailure
+        If scikit-learn cannot fit (e.g. ill-defined covariances).
+    """
+    gmm = SkGaussianMixture(n_components, covariance_type="full", reg_covar=1e-6, random_state=seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gmm.fit(cloud)
+        return GaussianMixture.from_sklearn(gmm)
+    except ValueError as exc:
+        raise FilterFailure(f"mixture fit failed: {exc}") from None
+
+
+class MixtureCloudFilter:
+    """Cloud -> propagate -> fit mixture -> update -> sample: the paper's loop."""
+
+    def __init__(self, name, meas: LinearMeasurement, dt, rk4_step, n_particles, n_components, rho=None):
+        self.name, self.meas, self.dt, self.rk4_step = name, meas, dt, rk4_step
+        self.n_particles, self.n_components, self.rho = n_particles, n_components, rho
+        self.cloud = None
+        self.last_prior: GaussianMixture | None = None
+
+    def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
+        self.cloud = prior.sample(self.n_particles, rng)
+
+    def _update(self, prior: GaussianMixture, y) -> tuple[GaussianMixture, dict]:
+        if self.name == "gsf":
+            return gsf_update(prior, self.meas, y), {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NGSFFallbackWarning)
+            r = ngsf_update(prior, self.meas, y, trust_region=self.rho if self.name == "ngsf_tr" else None)
+        extras = {"ngsf_status": r.status, "ngsf_fallback": r.fallback, "ngsf_objective": r.objective,
+                  "gsf_objective": r.gsf_objective}
+        return r.posterior, extras
+
+    def step(self, y, rng: np.random.Generator) -> Estimate:
+        t0 = time.perf_counter()
+        self.cloud = propagate(self.cloud, self.dt, step=self.rk4_step)
+        prior = fit_mixture(self.cloud, self.n_components, int(rng.integers(2**31 - 1)))
+        self.last_prior = prior
+        post, extras = self._update(prior, y)
+        self.cloud = post.sample(self.n_particles, rng)
+        return Estimate(post.mean(), post.cov(), extras, time.perf_counter() - t0)
+
+
+class RegularizedParticleFilter:
+    """Bootstrap particle filter with systematic resampling and Gaussian-kernel regularization."""
+
+    name = "pf"
+
+    def __init__(self, meas: LinearMeasurement, dt, rk4_step, n_particles):
+        self.meas, self.dt, self.rk4_step, self.n = meas, dt, rk4_step, n_particles
+        self.particles = None
+        L = np.linalg.cholesky(meas.R)  # R positive definite is required by the likelihood
+        self._L = L
+
+    def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
+        self.particles = prior.sample(self.n, rng)
+
+    def step(self, y, rng: np.random.Generator) -> Estimate:
+        t0 = time.perf_counter()
+        x = propagate(self.particles, self.dt, step=self.rk4_step)
+        z = np.linalg.solve(self._L, (y - x @ self.meas.C.T).T)
+        logw = -0.5 * np.sum(z**2, axis=0)
+        logw -= np.logaddexp.reduce(logw)
+        w = np.exp(logw)
+        w /= w.sum()
+        mean = w @ x
+        d = x - mean
+        cov = (w[:, None] * d).T @ d
+        ess = 1.0 / np.sum(w**2)
+        # systematic resampling
+        u = (rng.random() + np.arange(self.n)) / self.n
+        idx = np.minimum(np.searchsorted(np.cumsum(w), u), self.n - 1)
+        nx = x.shape[1]
+        h = (4.0 / (self.n * (nx + 2))) ** (1.0 / (nx + 4))  # Silverman's rule for a Gaussian kernel
+        jitter = rng.standard_normal((self.n, nx)) @ np.linalg.cholesky(cov + 1e-12 * np.eye(nx)).T
+        self.particles = x[idx] + h * jitter
+        return Estimate(mean, cov, {"ess": float(ess)}, time.perf_counter() - t0)
+
+
+class UnscentedKalmanFilter:
+    """UKF: unscented prediction through the Duffing flow, Kalman update (linear measurement)."""
+
+    name = "ukf"
+
+    def __init__(self, meas: LinearMeasurement, dt, rk4_step):
+        self.meas, self.dt, self.rk4_step = meas, dt, rk4_step
+        self.belief: Gaussian | None = None
+
+    def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
+        self.belief = prior
+
+    def step(self, y, rng: np.random.Generator) -> Estimate:
+        t0 = time.perf_counter()
+        mean, cov = unscented_transform(lambda p: propagate(p, self.dt, step=self.rk4_step), self.belief.mean,
+                                        self.belief.cov)
+        try:
+            pred = Gaussian(mean, cov)
+            self.belief = kalman_update(pred, self.meas, y)
+        except ValueError as exc:
+            raise FilterFailure(f"UKF update failed: {exc}") from None
+        return Estimate(self.belief.mean, self.belief.cov, {}, time.perf_counter() - t0)
+
+
+def make_filter(name: str, meas: LinearMeasurement, *, dt, rk4_step, n_particles, n_components, rho,
+                pf_particles):
+    """Build the filter called ``name`` (one of :data:`FILTER_NAMES`)."""
+    if name in ("gsf", "ngsf", "ngsf_tr"):
+        return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho)
+    if name == "pf":
+        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles)
+    if name == "ukf":
+        return UnscentedKalmanFilter(meas, dt, rk4_step)
+    raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTER_NAMES)}")
