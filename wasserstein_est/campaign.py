@@ -16,6 +16,8 @@ import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from .duffing_experiment import DuffingConfig, run_trial
 
 TRIALS_FILE = "trials.jsonl"
@@ -56,13 +58,10 @@ def _append(path: Path, record: dict) -> None:
 
 
 def _worker_init() -> None:
-    # One BLAS/OpenMP thread per worker process: the workers already use the cores.
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:  # pragma: no cover - threadpoolctl ships with scikit-learn
-        pass
+    # One BLAS/OpenMP thread per worker process: the workers already use the cores,
+    # and the matrices here are too small for threaded BLAS to pay (measured: a serial
+    # campaign with threaded BLAS ran 1.3x slower per trial).
+    threadpool_limits(1)
 
 
 def _run_trial_packed(config_dict: dict, trial: int) -> dict:
@@ -135,10 +134,11 @@ def run_campaign(
     if scheduler is not None:
         _run_dask(config, todo, scheduler, trials_path, done, progress)
     elif workers == 1:
-        for t in todo:
-            rec = run_trial(config, t, progress=progress)
-            _append(trials_path, rec)
-            done[t] = rec
+        with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
+            for t in todo:
+                rec = run_trial(config, t, progress=progress)
+                _append(trials_path, rec)
+                done[t] = rec
     else:
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
             futures = {pool.submit(_run_trial_packed, config.to_dict(), t): t for t in todo}
@@ -164,7 +164,7 @@ def _run_dask(config, todo, address, trials_path, done, progress):
         raise CampaignError(f"cannot reach the Dask scheduler at {address!r}: {exc}") from None
     try:
         futures = [client.submit(_run_trial_packed, config.to_dict(), t, pure=False) for t in todo]
-        for fut in dask_as_completed(futures):
+        for fut in dask_as_completed(futures, loop=client.loop):
             rec = fut.result()
             _append(trials_path, rec)
             done[rec["trial"]] = rec

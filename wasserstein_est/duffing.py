@@ -3,9 +3,12 @@ r"""The Duffing oscillator of the paper's Section IV, propagated for particle cl
 .. math:: \dot x_1 = x_2, \qquad \dot x_2 = -x_1 - 0.25\,x_2 - x_1^3.
 
 Propagation is classical fixed-step fourth-order Runge-Kutta, vectorized
-over particles.  The default step, 0.01 s, keeps the RK4 error below 1e-8
-over a 0.5 s sample interval for states of magnitude up to ~4 (checked
-against ``scipy.integrate.solve_ivp`` at rtol 1e-12 in the tests).
+over particles.  With the default step, 0.01 s, the error over one 0.5 s
+sample interval (against ``scipy.integrate.solve_ivp``, DOP853 at rtol
+1e-12) is below 1e-8 for initial states with :math:`\|x\| \le 2` and below
+1e-6 up to :math:`\|x\| \approx 6` (the cubic term stiffens the flow),
+far below the measurement noise (standard deviation 0.32); halving the step
+divides it by ~16.
 """
 
 from __future__ import annotations

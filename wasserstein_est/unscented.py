@@ -9,7 +9,10 @@ with :math:`\lambda = \alpha^2 (n + \kappa) - n` and weights
     W^m_i = W^c_i = \frac{1}{2(n+\lambda)}.
 
 Defaults :math:`\alpha = 1, \beta = 2, \kappa = 3 - n` (Julier's choice, all
-weights positive for n <= 2).
+weights positive for n <= 2).  The square root is the lower Cholesky factor
+(the columns of :math:`L`, as FilterPy's ``MerweScaledSigmaPoints`` uses);
+for a singular covariance, where Cholesky fails, the eigendecomposition
+factor is used instead (another valid square root, so other sigma points).
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta:
     n = mean.shape[0]
     kappa = 3.0 - n if kappa is None else kappa
     lam = alpha**2 * (n + kappa) - n
-    root = psd_factor((n + lam) * cov)  # columns are the square-root directions
+    try:
+        root = np.linalg.cholesky((n + lam) * cov)  # columns are the square-root directions
+    except np.linalg.LinAlgError:
+        root = psd_factor((n + lam) * cov)
     pts = np.vstack([mean, mean + root.T, mean - root.T])
     wm = np.full(2 * n + 1, 1.0 / (2.0 * (n + lam)))
     wc = wm.copy()

@@ -1,0 +1,231 @@
+"""The Duffing experiment: dynamics, the UKF's transform, configuration, seeding, campaigns, failures."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from filterpy.kalman import MerweScaledSigmaPoints, unscented_transform as fp_unscented_transform
+from scipy.integrate import solve_ivp
+
+from wasserstein_est import duffing_filters
+from wasserstein_est.campaign import CampaignError, read_trials, run_campaign
+from wasserstein_est.cli import main
+from wasserstein_est.duffing import duffing_rhs, propagate
+from wasserstein_est.duffing_experiment import DuffingConfig, run_trial, step_metrics
+from wasserstein_est.duffing_report import FIGURES, summarize
+from wasserstein_est.unscented import unscented_transform
+
+SMALL = dict(steps=3, particles=300, components=3, pf_particles=300)
+
+
+def test_rk4_propagation_matches_solve_ivp():
+    rng = np.random.default_rng(0)
+    x0 = 1.5 * rng.standard_normal((60, 2))
+    ref = np.array([solve_ivp(lambda t, x: duffing_rhs(x), (0, 0.5), x, rtol=1e-12, atol=1e-12,
+                              method="DOP853").y[:, -1] for x in x0])
+    err = np.abs(propagate(x0, 0.5) - ref).max(axis=1)
+    small = np.linalg.norm(x0, axis=1) <= 2
+    assert err[small].max() < 1e-8 and err.max() < 1e-6  # the accuracy the module documents
+    # fourth order: halving the step divides the error by ~16
+    err_half = np.abs(propagate(x0, 0.5, step=0.005) - ref).max()
+    assert 10 < err.max() / err_half < 20
+    np.testing.assert_array_equal(propagate(x0[0], 0.0), x0[0])
+
+
+def test_propagation_input_validation():
+    with pytest.raises(ValueError, match=r"x must have shape \(2,\) or \(N, 2\)"):
+        propagate(np.zeros(3), 0.5)
+    with pytest.raises(ValueError, match="duration must be a finite non-negative number"):
+        propagate(np.zeros(2), -1.0)
+    with pytest.raises(ValueError, match="step must be a positive number"):
+        propagate(np.zeros(2), 0.5, step=0.0)
+
+
+def test_unscented_transform_matches_filterpy():
+    mean, cov = np.array([0.3, -0.2]), np.array([[0.5, 0.1], [0.1, 0.3]])
+    fn = lambda p: propagate(p, 0.5)  # noqa: E731
+    mu, P = unscented_transform(fn, mean, cov)
+    pts = MerweScaledSigmaPoints(2, alpha=1.0, beta=2.0, kappa=1.0)
+    sig = fn(pts.sigma_points(mean, cov))
+    mu_ref, P_ref = fp_unscented_transform(sig, pts.Wm, pts.Wc)
+    np.testing.assert_allclose(mu, mu_ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(P, P_ref, rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        (dict(steps=0), "steps must be an integer >= 1; got 0"),
+        (dict(particles=-5), "particles must be an integer >= 1"),
+        (dict(components=20, particles=10), r"components \(20\) must not exceed particles \(10\)"),
+        (dict(filters=("gsf", "kalman")), "unknown filter\\(s\\) kalman; choose from gsf, ngsf, ngsf_tr, pf, ukf"),
+        (dict(filters=()), "filters must name at least one filter"),
+        (dict(filters=("gsf", "gsf")), "filters must not repeat a name"),
+        (dict(dt=0.0), "dt must be a positive number"),
+        (dict(noise_var=float("nan")), "noise_var must be a positive number"),
+        (dict(measure="range"), "measure must be one of full, position"),
+        (dict(rho=-1.0), "rho must be a finite number >= 0"),
+        (dict(x0=(0.0, float("inf"))), "x0 must be two finite numbers"),
+        (dict(steps=2.5), "steps must be an integer"),
+    ],
+)
+def test_config_validation(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        DuffingConfig(**kwargs)
+
+
+def _numbers(records):
+    return [(r["trial"], name, tr["means"], tr["covs"]) for r in records for name, tr in sorted(r["filters"].items())]
+
+
+def test_trial_is_deterministic_and_independent_of_filter_subset():
+    cfg = DuffingConfig(**SMALL, seed=3)
+    a = run_trial(cfg, 1)
+    b = run_trial(cfg, 1)
+    assert _numbers([a]) == _numbers([b])
+    sub = run_trial(DuffingConfig(**SMALL, seed=3, filters=("pf",)), 1)
+    assert sub["filters"]["pf"]["means"] == a["filters"]["pf"]["means"]
+    assert a["truth"] == sub["truth"]
+    other = run_trial(DuffingConfig(**SMALL, seed=4), 1)
+    assert other["truth"] != a["truth"]
+
+
+def test_same_seed_same_numbers_serial_processes_and_dask(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    cfg = DuffingConfig(**SMALL, filters=("gsf", "pf", "ukf"), seed=11)
+    serial = run_campaign(cfg, tmp_path / "s", trials=3, workers=1)
+    procs = run_campaign(cfg, tmp_path / "p", trials=3, workers=2)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
+        dask_recs = run_campaign(cfg, tmp_path / "d", trials=3, scheduler=cl.scheduler_address)
+    assert _numbers(serial) == _numbers(procs) == _numbers(dask_recs)
+    assert len(read_trials(tmp_path / "d" / "trials.jsonl")) == 3
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path):
+    pytest.importorskip("dask.distributed")
+    cfg = DuffingConfig(**SMALL, filters=("ukf",))
+    t0 = time.perf_counter()
+    with pytest.raises(CampaignError, match=r"cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'"):
+        run_campaign(cfg, tmp_path, trials=1, scheduler="tcp://127.0.0.1:9")
+    assert time.perf_counter() - t0 < 30
+
+
+def test_campaign_option_validation(tmp_path):
+    cfg = DuffingConfig(**SMALL, filters=("ukf",))
+    with pytest.raises(CampaignError, match="trials must be a positive integer; got 0"):
+        run_campaign(cfg, tmp_path, trials=0)
+    with pytest.raises(CampaignError, match="workers must be a positive integer"):
+        run_campaign(cfg, tmp_path, trials=1, workers=0)
+    run_campaign(cfg, tmp_path, trials=1)
+    with pytest.raises(CampaignError, match=r"cannot resume .*differs in steps"):
+        run_campaign(DuffingConfig(**{**SMALL, "steps": 4}, filters=("ukf",)), tmp_path, trials=1, resume=True)
+
+
+def test_resume_after_interruption_recomputes_nothing_and_loses_nothing(tmp_path):
+    out = tmp_path / "camp"
+    args = [sys.executable, "-m", "wasserstein_est.cli", "duffing", "--out", str(out), "--trials", "6", "--steps",
+            "3", "--particles", "300", "--components", "3", "--pf-particles", "300", "--filters", "gsf,pf",
+            "--seed", "5", "--quiet"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    trials_file = out / "trials.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if trials_file.exists() and len(trials_file.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = read_trials(trials_file)
+    assert 2 <= len(before) < 6, "the run was not interrupted mid-campaign"
+    with open(trials_file, "a") as fh:
+        fh.write('{"trial": 99, "trunc')  # a torn write, as an interrupt mid-line leaves it
+    cfg = DuffingConfig(**SMALL, filters=("gsf", "pf"), seed=5)
+    calls = []
+    real = run_trial
+
+    def counting(config, trial, progress=None):
+        calls.append(trial)
+        return real(config, trial, progress)
+
+    import wasserstein_est.campaign as campaign
+
+    campaign_run = campaign.run_trial
+    campaign.run_trial = counting
+    try:
+        resumed = run_campaign(cfg, out, trials=6, resume=True)
+    finally:
+        campaign.run_trial = campaign_run
+    assert sorted(calls) == sorted(set(range(6)) - set(before))
+    fresh = run_campaign(cfg, tmp_path / "fresh", trials=6)
+    assert _numbers(resumed) == _numbers(fresh)
+    assert len(trials_file.read_text().splitlines()) == 6
+
+
+def test_failing_filter_is_recorded_and_the_campaign_goes_on(tmp_path, monkeypatch):
+    real = duffing_filters.fit_mixture
+    calls = {"n": 0}
+
+    def flaky(cloud, n_components, seed):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise duffing_filters.FilterFailure("mixture fit failed: injected singular fit")
+        return real(cloud, n_components, seed)
+
+    monkeypatch.setattr(duffing_filters, "fit_mixture", flaky)
+    cfg = DuffingConfig(**SMALL, filters=("gsf", "ukf"))
+    recs = run_campaign(cfg, tmp_path, trials=2)
+    tr = recs[0]["filters"]["gsf"]
+    assert tr["failure"] == "mixture fit failed: injected singular fit" and tr["failed_at"] == 1
+    assert len(recs[0]["filters"]["ukf"]["means"]) == 3
+    assert len(recs[1]["filters"]["gsf"]["means"]) == 3  # the next trial ran normally
+    rows = step_metrics(recs[0])
+    assert any(r["status"].startswith("failed: mixture fit failed") for r in rows)
+    s = summarize(recs, cfg)
+    assert s["filters"]["gsf"]["failed_trials"] == 1 and s["filters"]["ukf"]["failed_trials"] == 0
+
+
+def test_cli_duffing_writes_the_results_folder(tmp_path, capsys):
+    out = tmp_path / "res"
+    rc = main(["duffing", "--out", str(out), "--steps", "3", "--particles", "300", "--components", "3",
+               "--pf-particles", "300", "--trials", "2", "--quiet", "--measure", "position"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    for name in ("config.json", "trials.jsonl", "metrics.csv", "summary.json", *FIGURES):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "fig1_clouds.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["filters"]) == {"gsf", "ngsf", "ngsf_tr", "pf", "ukf"}
+    assert summary["trials"] == 2
+    assert "ANEES 95% band" in text and "ngsf_tr" in text
+    # the metrics' RMSE is recomputed independently from the raw trial records
+    recs = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    errs = [np.asarray(r["filters"]["ukf"]["means"])[:, 0] - np.asarray(r["truth"])[1:, 0] for r in recs]
+    assert summary["filters"]["ukf"]["rmse_x1"] == pytest.approx(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+
+
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["--steps", "0"], "steps must be an integer >= 1"),
+        (["--components", "50", "--particles", "20"], "must not exceed particles"),
+        (["--filters", "gsf,ekf"], "unknown filter\\(s\\) ekf"),
+        (["--trials", "0"], "trials must be a positive integer"),
+    ],
+)
+def test_cli_duffing_rejects_bad_options(tmp_path, capsys, argv, pattern):
+    import re
+
+    assert main(["duffing", "--out", str(tmp_path), "--quiet", *argv]) == 2
+    assert re.search(pattern, capsys.readouterr().err)
+
+
+def test_cli_bad_x0_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit):
+        main(["duffing", "--x0", "1,2,3"])
+    assert "--x0 must be two numbers" in capsys.readouterr().err
