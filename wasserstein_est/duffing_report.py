@@ -184,43 +184,37 @@ def figure_estimates(record: dict, config: DuffingConfig, component: int, path: 
     plt.close(fig)
 
 
-def figure_rmse(records: list[dict], config: DuffingConfig, path: Path) -> None:
+def _per_step_figure(records, config, path, key, reduce, ylabel, title, band=None):
     import matplotlib.pyplot as plt
 
     arrays = per_step_arrays(records, config)
     t = config.dt * np.arange(1, config.steps + 1)
     fig, ax = plt.subplots(figsize=(7, 4))
+    if band is not None:
+        ax.axhspan(*band, color="0.85", label=f"95% chi-square band ({len(records)} trial(s))")
+        ax.axhline(2.0, color="0.5", lw=0.8, ls="--")
     for name, a in arrays.items():
-        ax.plot(t, np.sqrt(np.nanmean(a["sq_err"], axis=0)), ".-", color=_COLORS[name], label=_LABELS[name])
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("RMSE of the posterior mean")
+        ax.plot(t, reduce(a[key]), ".-", color=_COLORS[name], label=_LABELS[name])
     ax.set_yscale("log")
-    ax.set_title(f"RMSE over {len(records)} trial(s)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def figure_rmse(records: list[dict], config: DuffingConfig, path: Path) -> None:
+    """RMSE of the posterior mean against the truth, per step, over trials."""
+    _per_step_figure(records, config, path, "sq_err", lambda a: np.sqrt(np.nanmean(a, axis=0)),
+                     "RMSE of the posterior mean", f"RMSE over {len(records)} trial(s)")
 
 
 def figure_nees(records: list[dict], config: DuffingConfig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    arrays = per_step_arrays(records, config)
-    t = config.dt * np.arange(1, config.steps + 1)
-    lo, hi = nees_band(len(records))
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.axhspan(lo, hi, color="0.85", label=f"95% chi-square band ({len(records)} trial(s))")
-    ax.axhline(2.0, color="0.5", lw=0.8, ls="--")
-    for name, a in arrays.items():
-        ax.plot(t, np.nanmean(a["nees"], axis=0), ".-", color=_COLORS[name], label=_LABELS[name])
-    ax.set_yscale("log")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("ANEES (consistent: 2)")
-    ax.set_title("Normalized estimation error squared")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    """ANEES per step with the 95% chi-square band."""
+    _per_step_figure(records, config, path, "nees", lambda a: np.nanmean(a, axis=0), "ANEES (consistent: 2)",
+                     "Normalized estimation error squared", band=nees_band(len(records)))
 
 
 FIGURES = ("fig1_clouds.png", "fig2_position.png", "fig3_velocity.png", "rmse.png", "nees.png")
