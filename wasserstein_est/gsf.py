@@ -27,6 +27,7 @@ import numpy as np
 from .distributions import GaussianMixture
 from .kalman import CovarianceForm, LinearUpdateBatch, linear_update_batch
 from .measurement import LinearMeasurement
+from .nonlinear import Linearization, NonlinearMeasurement, component_models
 
 
 @dataclass(frozen=True)
@@ -38,13 +39,15 @@ class GSFStep:
     log_weights: np.ndarray  #: log lambda_i^+, (M,); -inf where lambda_i^- = 0
     log_likelihood: float  #: log p(y) = log sum_i lambda_i^- N(y; C x_i, S_i)
     batch: LinearUpdateBatch  #: innovations, innovation covariances, component log-likelihoods
+    C: np.ndarray  #: per-component measurement matrices C_i (M, m, n) (all C for a linear sensor)
+    R: np.ndarray  #: per-component noise covariances R_i (M, m, m) (R + Omega_i when linearized)
 
 
-def _check_mixture_pair(prior: GaussianMixture, meas: LinearMeasurement) -> None:
+def _check_mixture_pair(prior: GaussianMixture, meas) -> None:
     if not isinstance(prior, GaussianMixture):
         raise ValueError(f"prior_mixture must be a GaussianMixture; got {type(prior).__name__}")
-    if not isinstance(meas, LinearMeasurement):
-        raise ValueError(f"meas must be a LinearMeasurement; got {type(meas).__name__}")
+    if not isinstance(meas, (LinearMeasurement, NonlinearMeasurement)):
+        raise ValueError(f"meas must be a LinearMeasurement or NonlinearMeasurement; got {type(meas).__name__}")
     meas.check_state_dim(prior.dim, "prior_mixture")
 
 
@@ -65,6 +68,7 @@ def gsf_step(
     y,
     *,
     covariance_form: CovarianceForm = "joseph",
+    linearization: Linearization = "unscented",
 ) -> GSFStep:
     """GSF update returning the posterior and its per-component quantities.
 
@@ -72,19 +76,21 @@ def gsf_step(
     """
     _check_mixture_pair(prior_mixture, meas)
     yv = meas.check_y(y)
+    C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
     b = linear_update_batch(
         prior_mixture.means,
         prior_mixture.covs,
-        meas.C,
-        meas.R,
+        meas.C if offsets is None else C,
+        meas.R if offsets is None else R,
         yv,
         covariance_form=covariance_form,
+        offsets=offsets,
     )
     logw, lse = bayes_log_weights(prior_mixture.weights, b.log_likelihoods)
     w = np.exp(logw)
     w /= w.sum()  # exact normalization of the float weights; logw already normalized
     post = GaussianMixture._trusted(w, b.means, b.covs)
-    return GSFStep(post, b.gains, logw, lse, b)
+    return GSFStep(post, b.gains, logw, lse, b, C, R)
 
 
 def gsf_update(
@@ -93,6 +99,7 @@ def gsf_update(
     y,
     *,
     covariance_form: CovarianceForm = "joseph",
+    linearization: Linearization = "unscented",
 ) -> GaussianMixture:
     """Posterior mixture of the Gaussian Sum Filter (the paper's Algorithm 1).
 
@@ -102,12 +109,16 @@ def gsf_update(
     ----------
     prior_mixture : GaussianMixture
         Prior with M components of dimension n.
-    meas : LinearMeasurement
-        The sensor, with C of shape (m, n).
+    meas : LinearMeasurement or NonlinearMeasurement
+        The sensor, with C of shape (m, n); a nonlinear sensor is linearized
+        about each component (:mod:`wasserstein_est.nonlinear`).
     y : array-like (m,)
         The measurement.
     covariance_form : {"joseph", "standard"}
         How each component covariance is evaluated (see :func:`kalman_step`).
+    linearization : {"unscented", "first-order"}
+        For a nonlinear sensor: statistical (sigma-point) or first-order
+        linearization per component (the extended Gaussian-sum filter).
 
     Raises
     ------
@@ -115,4 +126,4 @@ def gsf_update(
         On mismatched dimensions, a non-finite ``y``, or an innovation
         covariance that is not positive definite (naming the component).
     """
-    return gsf_step(prior_mixture, meas, y, covariance_form=covariance_form).posterior
+    return gsf_step(prior_mixture, meas, y, covariance_form=covariance_form, linearization=linearization).posterior

@@ -29,6 +29,7 @@ from ._validation import check_array
 from .distributions import Gaussian, _LOG_2PI
 from .linalg import chol_logdet, chol_solve, cholesky_or_raise, symmetric_part
 from .measurement import LinearMeasurement
+from .nonlinear import NonlinearMeasurement, component_models
 
 CovarianceForm = Literal["joseph", "standard"]
 
@@ -46,12 +47,15 @@ class LinearUpdateBatch:
 
 
 def innovation_covariance(covs: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
-    r""":math:`S_i = C P_i C^T + R` for covs (M, n, n) -> (M, m, m)."""
-    return symmetric_part(C @ covs @ C.T + R)
+    r""":math:`S_i = C_i P_i C_i^T + R_i` for covs (M, n, n) -> (M, m, m); C and R shared or per component."""
+    return symmetric_part(C @ covs @ np.swapaxes(C, -1, -2) + R)
 
 
 def joseph_covariance(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
-    r"""Joseph form :math:`(I - H_i C) P_i (I - H_i C)^T + H_i R H_i^T`, batched; valid for any gain."""
+    r"""Joseph form :math:`(I - H_i C_i) P_i (I - H_i C_i)^T + H_i R_i H_i^T`, batched; valid for any gain.
+
+    ``C`` (m, n) and ``R`` (m, m) are shared, or given per component as (M, m, n), (M, m, m).
+    """
     n = covs.shape[-1]
     A = np.eye(n) - gains @ C
     return symmetric_part(A @ covs @ np.swapaxes(A, -1, -2) + gains @ R @ np.swapaxes(gains, -1, -2))
@@ -67,8 +71,14 @@ def linear_update_batch(
     covariance_form: CovarianceForm = "joseph",
     name: str = "innovation covariance C P_i C^T + R",
     indexed: bool = True,
+    offsets: np.ndarray | None = None,
 ) -> LinearUpdateBatch:
     """Kalman update of every component at once (validated arrays in, no checks here).
+
+    ``C`` (m, n) and ``R`` (m, m) may instead be per component, (M, m, n) and
+    (M, m, m), as a linearized nonlinear sensor gives them; ``offsets`` (M, m)
+    then holds :math:`b_i` of the affine model :math:`y \approx C_i x + b_i + n`,
+    whose predicted measurement is :math:`C_i x_i + b_i`.
 
     Raises
     ------
@@ -79,11 +89,12 @@ def linear_update_batch(
     S = innovation_covariance(covs, C, R)
     L = cholesky_or_raise(S, name, indexed=indexed)  # positive-definiteness check and log det
     CP = C @ covs  # (M, m, n)
-    nu = y - means @ C.T  # (M, m)
+    predicted = np.einsum("...jk,...k->...j", C, means)  # C_i x_i, (M, m)
+    nu = y - (predicted if offsets is None else predicted + offsets)
     # One batched solve gives S_i^{-1} C P_i (= K_i^T, S_i symmetric) and S_i^{-1} nu_i together.
     X = np.linalg.solve(S, np.concatenate([CP, nu[..., None]], axis=-1))
     gains = np.swapaxes(X[..., :-1], -1, -2)
-    m = C.shape[0]
+    m = C.shape[-2]
     maha = np.einsum("ij,ij->i", nu, X[..., -1])
     loglik = -0.5 * (maha + chol_logdet(L) + m * _LOG_2PI)
     post_means = means + np.einsum("ijk,ik->ij", gains, nu)
@@ -107,47 +118,55 @@ class KalmanStep:
     log_likelihood: float  #: log N(y; C x, S)
 
 
-def _check_pair(prior: Gaussian, meas: LinearMeasurement) -> None:
+def _check_pair(prior: Gaussian, meas, *, allow_nonlinear: bool = False) -> None:
     if not isinstance(prior, Gaussian):
         raise ValueError(f"prior must be a Gaussian; got {type(prior).__name__}")
-    if not isinstance(meas, LinearMeasurement):
-        raise ValueError(f"meas must be a LinearMeasurement; got {type(meas).__name__}")
+    kinds = (LinearMeasurement, NonlinearMeasurement) if allow_nonlinear else (LinearMeasurement,)
+    if not isinstance(meas, kinds):
+        names = " or ".join(k.__name__ for k in kinds)
+        raise ValueError(f"meas must be a {names}; got {type(meas).__name__}")
     meas.check_state_dim(prior.dim)
 
 
 def kalman_step(
-    prior: Gaussian, meas: LinearMeasurement, y, *, covariance_form: CovarianceForm = "joseph"
+    prior: Gaussian, meas, y, *, covariance_form: CovarianceForm = "joseph", linearization: str = "unscented"
 ) -> KalmanStep:
     """Kalman update returning the posterior, gain, innovation, its covariance and log-likelihood.
 
     Parameters
     ----------
     prior : Gaussian
-    meas : LinearMeasurement
+    meas : LinearMeasurement or NonlinearMeasurement
+        A nonlinear sensor is linearized about the prior: ``"first-order"``
+        gives the extended Kalman filter, ``"unscented"`` (default) the
+        unscented (statistical-linearization) update.
     y : array-like (m,)
     covariance_form : {"joseph", "standard"}
         ``"joseph"`` (default) evaluates :math:`(I-KC)P(I-KC)^T + KRK^T`, which
         stays PSD under round-off; ``"standard"`` evaluates the paper's
         eq. (sigmae+), :math:`P - K C P`.
+    linearization : {"unscented", "first-order"}
     """
-    _check_pair(prior, meas)
+    _check_pair(prior, meas, allow_nonlinear=True)
     yv = meas.check_y(y)
+    C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization)
     b = linear_update_batch(
         prior.mean[None],
         prior.cov[None],
-        meas.C,
-        meas.R,
+        C,
+        R,
         yv,
         covariance_form=covariance_form,
         name="innovation covariance C P C^T + R",
         indexed=False,
+        offsets=offsets,
     )
     post = Gaussian._trusted(b.means[0], b.covs[0])
     return KalmanStep(post, b.gains[0], b.innovations[0], b.innovation_covs[0], float(b.log_likelihoods[0]))
 
 
 def kalman_update(
-    prior: Gaussian, meas: LinearMeasurement, y, *, covariance_form: CovarianceForm = "joseph"
+    prior: Gaussian, meas, y, *, covariance_form: CovarianceForm = "joseph", linearization: str = "unscented"
 ) -> Gaussian:
     r"""Posterior of the Kalman update, the paper's eqs. (update) and (sigmae+).
 
@@ -160,7 +179,7 @@ def kalman_update(
         On mismatched dimensions, a non-finite ``y``, or an innovation
         covariance that is not positive definite.
     """
-    return kalman_step(prior, meas, y, covariance_form=covariance_form).posterior
+    return kalman_step(prior, meas, y, covariance_form=covariance_form, linearization=linearization).posterior
 
 
 def kalman_gains(

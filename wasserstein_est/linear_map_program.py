@@ -37,6 +37,7 @@ from .gsf import _check_mixture_pair
 from .kalman import kalman_gains
 from .linalg import psd_factor
 from .measurement import LinearMeasurement
+from .nonlinear import component_models
 from .objectives import error_map, joint_second_moment
 
 DEFAULT_SOLVER = "CLARABEL"
@@ -83,13 +84,14 @@ class LinearMapW2Program:
         self.n_solves = 0
 
     def set_data(self, factors: np.ndarray, C: np.ndarray) -> None:
-        """Set the parameters from factors ``F_i`` (M, N, N) and the measurement matrix."""
+        """Set the parameters from factors ``F_i`` (M, N, N) and C (m, n) or per component (M, m, n)."""
         M, n, m = self.shape
         for i in range(M):
             F = factors[i]
+            Ci = C[i] if C.ndim == 3 else C
             Fx, Fe, Fn = F[:n], F[n : 2 * n], F[2 * n :]
             self.P1[i].value = Fx
-            self.P2[i].value = C @ Fx - C @ Fe + Fn
+            self.P2[i].value = Ci @ Fx - Ci @ Fe + Fn
             self.P3[i].value = Fe - Fx
 
     def solve(self, solver: str = DEFAULT_SOLVER, **solver_options) -> dict:
@@ -256,8 +258,9 @@ def solve_kalman_w2(
 
 def solve_gsf_bound(
     prior_mixture: GaussianMixture,
-    meas: LinearMeasurement,
+    meas,
     *,
+    linearization: str = "unscented",
     solver: str = DEFAULT_SOLVER,
     rebuild: bool = False,
     **solver_options,
@@ -267,7 +270,9 @@ def solve_gsf_bound(
     Each component's joint second moment uses the latent variable
     :math:`z_i^- \sim \mathcal N(x_i, P_i)` and the orthogonality condition
     (eq. (Exe3)).  The minimizer is the per-component Kalman gains,
-    eqs. (Hi), (Gi); the result compares with them.
+    eqs. (Hi), (Gi); the result compares with them.  A nonlinear sensor is
+    linearized per component first (``linearization``), so that component
+    :math:`i` uses its own :math:`C_i` and :math:`R_i`.
 
     Raises
     ------
@@ -276,10 +281,12 @@ def solve_gsf_bound(
     """
     _check_mixture_pair(prior_mixture, meas)
     M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
-    S = np.stack([joint_second_moment(prior_mixture.component(i), meas) for i in range(M)])
+    C, R, _ = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
+    models = [LinearMeasurement(C[i], R[i]) for i in range(M)]
+    S = np.stack([joint_second_moment(prior_mixture.component(i), models[i]) for i in range(M)])
     prog = get_program(M, n, m, rebuild=rebuild)
-    prog.set_data(psd_factor(S), meas.C)
+    prog.set_data(psd_factor(S), C)
     out = prog.solve(solver, **solver_options)
-    G_ref, H_ref = kalman_maps_closed_form(prior_mixture.covs, meas.C, meas.R)
-    ref_obj = float(sum(_objective(G_ref[i], H_ref[i], meas.C, S[i]) for i in range(M)))
+    G_ref, H_ref = kalman_maps_closed_form(prior_mixture.covs, C, R)
+    ref_obj = float(sum(_objective(G_ref[i], H_ref[i], C[i], S[i]) for i in range(M)))
     return _result(out, out["G"], out["H"], G_ref, H_ref, ref_obj, solver, {"reference": "closed form, eqs. (Hi), (Gi)"})

@@ -48,7 +48,8 @@ from .distributions import GaussianMixture
 from .gsf import _check_mixture_pair, gsf_step
 from .kalman import joseph_covariance, kalman_gains
 from .measurement import LinearMeasurement
-from .objectives import component_costs
+from .nonlinear import component_models
+from .objectives import costs_per_component
 
 METHODS = ("ipopt", "sqpmethod", "slsqp")
 
@@ -83,11 +84,12 @@ class NGSFResult:
     weight_sum_error: float  #: |sum(lambda) - 1| as the solver returned it, before normalization
 
 
-def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas: LinearMeasurement) -> tuple[float, int]:
+def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas, linearization: str = "unscented") -> tuple[float, int]:
     r"""Global optimum of (costmod): :math:`(\min_i \mathrm{tr} P_i^+,\ \arg\min_i)` with Kalman gains."""
     _check_mixture_pair(prior_mixture, meas)
-    K = kalman_gains(prior_mixture.covs, meas.C, meas.R)
-    J = component_costs(K, prior_mixture.covs, meas)
+    C, R, _ = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
+    K = kalman_gains(prior_mixture.covs, C, R)
+    J = costs_per_component(K, prior_mixture.covs, C, R)
     i = int(np.argmin(J))
     return float(J[i]), i
 
@@ -99,11 +101,9 @@ class _SymbolicNGSF:
         self.M, self.n, self.m, self.trust_region = M, n, m, trust_region
         nh = n * m
         x = ca.SX.sym("x", M * nh + M)
-        p = ca.SX.sym("p", M * n * n + m * n + m * m + M + 1)
-        o = M * n * n
-        C = ca.reshape(p[o : o + m * n], m, n)
-        R = ca.reshape(p[o + m * n : o + m * n + m * m], m, m)
-        logw_ref = p[o + m * n + m * m : o + m * n + m * m + M]
+        p = ca.SX.sym("p", M * (n * n + m * n + m * m) + M + 1)
+        oc, orr = M * n * n, M * (n * n + m * n)  # offsets of the C_i and R_i blocks
+        logw_ref = p[M * (n * n + m * n + m * m) : M * (n * n + m * n + m * m) + M]
         rho = p[-1]
         lam = x[M * nh :]
         eye = ca.SX.eye(n)
@@ -111,6 +111,8 @@ class _SymbolicNGSF:
         for i in range(M):
             H = ca.reshape(x[i * nh : (i + 1) * nh], n, m)
             P = ca.reshape(p[i * n * n : (i + 1) * n * n], n, n)
+            C = ca.reshape(p[oc + i * m * n : oc + (i + 1) * m * n], m, n)
+            R = ca.reshape(p[orr + i * m * m : orr + (i + 1) * m * m], m, m)
             A = ca.mtimes(H, C) - eye
             J = ca.trace(ca.mtimes([A, P, A.T])) + ca.trace(ca.mtimes([H, R, H.T]))
             f += lam[i] * J
@@ -122,16 +124,9 @@ class _SymbolicNGSF:
         self.n_g = len(g)
 
     def pack_p(self, covs, C, R, logw_ref, rho) -> np.ndarray:
-        """Parameters in CasADi's column-major layout."""
-        return np.concatenate(
-            [
-                np.transpose(covs, (0, 2, 1)).ravel(),
-                C.T.ravel(),
-                R.T.ravel(),
-                logw_ref,
-                [rho],
-            ]
-        )
+        """Parameters in CasADi's column-major layout; C (M, m, n) and R (M, m, m) per component."""
+        cm = lambda a: np.transpose(a, (0, 2, 1)).ravel()  # noqa: E731  (column-major per matrix)
+        return np.concatenate([cm(covs), cm(C), cm(R), logw_ref, [rho]])
 
     def pack_x(self, gains, lam) -> np.ndarray:
         return np.concatenate([np.transpose(gains, (0, 2, 1)).ravel(), lam])
@@ -246,10 +241,11 @@ get_ngsf_solver.cache_clear = _cached_solver.cache_clear
 
 def ngsf_update(
     prior_mixture: GaussianMixture,
-    meas: LinearMeasurement,
+    meas,
     y,
     *,
     trust_region: float | None = None,
+    linearization: str = "unscented",
     method: str = "ipopt",
     max_iter: int = 500,
     tol: float = 1e-10,
@@ -260,7 +256,9 @@ def ngsf_update(
     Parameters
     ----------
     prior_mixture : GaussianMixture
-    meas : LinearMeasurement
+    meas : LinearMeasurement or NonlinearMeasurement
+        A nonlinear sensor is linearized per component (``linearization``);
+        (costmod) then uses each component's :math:`C_i` and :math:`R_i`.
     y : array-like (m,)
     trust_region : float or None
         ``None`` (default): the paper's problem, no bound on the weights.
@@ -287,7 +285,7 @@ def ngsf_update(
     deviation is recorded in ``weight_sum_error``).  See the module
     docstring for where the optimum of (costmod) lies.
     """
-    gsf = gsf_step(prior_mixture, meas, y)
+    gsf = gsf_step(prior_mixture, meas, y, linearization=linearization)
     if trust_region is not None and (not np.isfinite(trust_region) or trust_region < 0):
         raise ValueError(f"trust_region must be None or a finite rho >= 0; got {trust_region!r}")
     M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
@@ -303,14 +301,14 @@ def ngsf_update(
     lam0 = gsf.posterior.weights
     K = gsf.gains
     logw_ref = np.maximum(gsf.log_weights, np.log(_KL_FLOOR))
-    p = sym.pack_p(prior_mixture.covs, meas.C, meas.R, logw_ref, float(trust_region or 0.0))
+    p = sym.pack_p(prior_mixture.covs, gsf.C, gsf.R, logw_ref, float(trust_region or 0.0))
     x0 = sym.pack_x(K, lam0)
     lbx = np.concatenate([np.full(M * n * m, -np.inf), np.zeros(M)])
     ubx = np.concatenate([np.full(M * n * m, np.inf), np.ones(M)])
     if trust_region == 0:
         lbx[M * n * m :] = lam0
         ubx[M * n * m :] = lam0
-    gsf_obj = float(lam0 @ component_costs(K, prior_mixture.covs, meas))
+    gsf_obj = float(lam0 @ costs_per_component(K, prior_mixture.covs, gsf.C, gsf.R))
     t0 = time.perf_counter()
     try:
         x, status, iters, success = solver.solve(x0, p, lbx, ubx)
@@ -323,11 +321,10 @@ def ngsf_update(
     if success and finite and sum_err <= WEIGHT_SUM_TOL:
         lam = np.clip(lam, 0.0, None)
         lam = lam / lam.sum()
-        yv = meas.check_y(y)
-        means = prior_mixture.means + np.einsum("ijk,ik->ij", gains, yv - prior_mixture.means @ meas.C.T)
-        covs = joseph_covariance(prior_mixture.covs, gains, meas.C, meas.R)
+        means = prior_mixture.means + np.einsum("ijk,ik->ij", gains, gsf.batch.innovations)
+        covs = joseph_covariance(prior_mixture.covs, gains, gsf.C, gsf.R)
         post = GaussianMixture._trusted(lam, means, covs)
-        obj = float(lam @ component_costs(gains, prior_mixture.covs, meas))
+        obj = float(lam @ costs_per_component(gains, prior_mixture.covs, gsf.C, gsf.R))
         return NGSFResult(post, lam, gains, obj, gsf_obj, status, iters, True, False, method, elapsed, sum_err)
     warnings.warn(
         f"nGSF ({method}) failed with status {status!r} (weight-sum error {sum_err:.3g}); "

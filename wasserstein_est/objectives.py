@@ -103,7 +103,12 @@ def component_costs(gains: np.ndarray, covs: np.ndarray, meas: LinearMeasurement
     Batched: gains (M, n, m), covs (M, n, n) -> (M,).  :math:`J_i` is the trace
     of the Joseph-form posterior covariance for gain :math:`H_i`.
     """
-    return np.trace(joseph_covariance(covs, gains, meas.C, meas.R), axis1=1, axis2=2)
+    return costs_per_component(gains, covs, meas.C, meas.R)
+
+
+def costs_per_component(gains: np.ndarray, covs: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    r""":math:`J_i` with C, R shared or per component (C (M, m, n), R (M, m, m)); arrays in, (M,) out."""
+    return np.trace(joseph_covariance(covs, gains, C, R), axis1=1, axis2=2)
 
 
 def ngsf_objective(gains, weights, prior_mixture: GaussianMixture, meas: LinearMeasurement) -> float:

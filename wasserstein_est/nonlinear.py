@@ -1,0 +1,237 @@
+r"""Nonlinear measurements :math:`y = g(x) + n` and their per-component linearizations.
+
+The paper's future work: "relax the linear Gaussian measurement restriction".
+Each prior component :math:`\mathcal N(x_i, P_i)` is given its own affine model
+
+.. math:: y \approx C_i x + b_i + n_i, \qquad n_i \sim \mathcal N(0, R + \Omega_i),
+
+after which every linear machinery of the package applies unchanged
+(:func:`~wasserstein_est.gsf.gsf_update`, :func:`~wasserstein_est.kalman.kalman_update`,
+the cvxpy programs, :func:`~wasserstein_est.ngsf.ngsf_update`).  Two ways:
+
+``"first-order"`` (extended Kalman / Gaussian-sum filter)
+    :math:`C_i = \partial g/\partial x\,(x_i)`, :math:`b_i = g(x_i) - C_i x_i`,
+    :math:`\Omega_i = 0`.
+``"unscented"`` (statistical linear regression on sigma points)
+    with sigma points :math:`\chi_j` of :math:`\mathcal N(x_i, P_i)` and weights
+    :math:`w_j`: :math:`\bar y = \sum_j w^m_j g(\chi_j)`,
+    :math:`P_{xy} = \sum_j w^c_j (\chi_j - x_i)(g(\chi_j) - \bar y)^T`,
+    :math:`P_{yy} = \sum_j w^c_j (g(\chi_j) - \bar y)(\cdot)^T`; then
+    :math:`C_i = P_{xy}^T P_i^{-1}`, :math:`b_i = \bar y - C_i x_i` and the
+    linearization error :math:`\Omega_i = P_{yy} - C_i P_i C_i^T` is added to
+    the noise.  Sigma-point parameters :math:`\alpha = 1, \beta = 2, \kappa = 0`
+    keep every covariance weight non-negative, so :math:`\Omega_i` is PSD.
+
+The Jacobian comes from CasADi's automatic differentiation of ``g`` when the
+user gives none: ``g`` is traced once with a symbolic state, which works for
+functions written with arithmetic, NumPy ufuncs or CasADi operations.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from ._validation import check_array, check_covariance, check_measurement, freeze
+from .distributions import _Frozen
+from .linalg import psd_factor, symmetric_part
+from .measurement import LinearMeasurement
+
+Linearization = Literal["first-order", "unscented"]
+LINEARIZATIONS = ("first-order", "unscented")
+
+
+def _trace(g, n: int):
+    """CasADi expression of g(x) for a symbolic x, or None if g cannot be traced."""
+    x = ca.SX.sym("x", n)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # casadi's notice about numpy ufuncs on SX
+            out = g(x)
+        if isinstance(out, np.ndarray):
+            out = ca.vertcat(*[ca.SX(v) for v in out.ravel().tolist()])
+        elif isinstance(out, (list, tuple)):
+            out = ca.vertcat(*[ca.SX(v) for v in out])
+        else:
+            out = ca.SX(out)
+        expr = ca.vec(out)
+        # A trace can succeed and still be wrong (float() of a symbol gives nan, for one):
+        # check it against direct numeric calls of g at two points.
+        fn = ca.Function("g_traced", [x], [expr])
+        for probe in (np.linspace(0.3, 1.1, n), np.linspace(-0.7, 0.4, n)):
+            direct = np.atleast_1d(np.asarray(g(probe), dtype=float)).ravel()
+            traced = np.array(fn(probe), dtype=float).ravel()
+            if direct.shape != traced.shape or not np.allclose(traced, direct, rtol=1e-10, atol=1e-12):
+                return None
+        return x, expr
+    except Exception:  # any failure to trace means: no automatic Jacobian
+        return None
+
+
+class NonlinearMeasurement(_Frozen):
+    r"""The sensor :math:`y = g(x) + n`, :math:`n \sim \mathcal N(0, R)`.
+
+    Parameters
+    ----------
+    g : callable or casadi.Function
+        Maps a state (n,) to a measurement (m,) (or a scalar when m = 1).
+    R : array-like (m, m)
+        Noise covariance, symmetric PSD.
+    dim_state : int
+        State dimension n.
+    jacobian : callable, optional
+        Maps a state (n,) to :math:`\partial g/\partial x` (m, n).  When
+        omitted, CasADi differentiates ``g`` (which must then be traceable).
+
+    Raises
+    ------
+    ValueError
+        If ``R`` is malformed, if ``g``'s output length does not match ``R``,
+        or if ``g`` cannot be traced and no ``jacobian`` is given.
+    """
+
+    __slots__ = ("_g", "_jac", "_R", "_n", "_fn", "_maps")
+
+    def __init__(self, g, R, dim_state: int, *, jacobian=None):
+        if isinstance(dim_state, bool) or not isinstance(dim_state, (int, np.integer)) or dim_state < 1:
+            raise ValueError(f"dim_state must be a positive integer; got {dim_state!r}")
+        n = int(dim_state)
+        Rm = check_covariance(np.atleast_2d(np.asarray(R, dtype=float)), "R")
+        if isinstance(g, ca.Function):
+            traced = (ca.SX.sym("x", n), None)
+            traced = (traced[0], ca.vec(g(traced[0])))
+        elif callable(g):
+            traced = _trace(g, n)
+        else:
+            raise ValueError(f"g must be callable or a casadi.Function; got {type(g).__name__}")
+        fn = None
+        if traced is not None:
+            x, expr = traced
+            J = ca.jacobian(expr, x) if jacobian is None else ca.SX.zeros(expr.numel(), n)
+            fn = ca.Function("g_and_jacobian", [x], [expr, J])
+            m = expr.numel()
+        elif jacobian is None:
+            raise ValueError(
+                "g could not be traced by CasADi for automatic differentiation; "
+                "write it with arithmetic, NumPy ufuncs or casadi functions, or pass jacobian="
+            )
+        else:
+            m = np.atleast_1d(np.asarray(g(np.zeros(n)), dtype=float)).size
+        if Rm.shape != (m, m):
+            raise ValueError(f"R must have shape ({m}, {m}) to match g's output length {m}; got {Rm.shape}")
+        for key, val in (("_g", g), ("_jac", jacobian), ("_R", freeze(Rm)), ("_n", n), ("_fn", fn), ("_maps", {})):
+            object.__setattr__(self, key, val)
+
+    @property
+    def R(self) -> np.ndarray:
+        """Noise covariance (m, m)."""
+        return self._R
+
+    @property
+    def dim_state(self) -> int:
+        return self._n
+
+    @property
+    def dim_meas(self) -> int:
+        return self._R.shape[0]
+
+    def check_state_dim(self, n: int, what: str = "prior") -> None:
+        if n != self._n:
+            raise ValueError(f"{what} has state dimension {n} but the measurement function g takes {self._n}")
+
+    def check_y(self, y) -> np.ndarray:
+        return check_measurement(y, self.dim_meas)
+
+    def _mapped(self, N: int):
+        if N not in self._maps:
+            self._maps[N] = self._fn.map(N)
+        return self._maps[N]
+
+    def evaluate(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """``g`` and its Jacobian at points x (N, n): arrays (N, m) and (N, m, n)."""
+        pts = check_array(x, "x", ndim=2)
+        N, n, m = pts.shape[0], self._n, self.dim_meas
+        if pts.shape[1] != n:
+            raise ValueError(f"x must have shape (N, {n}); got {pts.shape}")
+        if self._fn is not None and self._jac is None:
+            val, jac = self._mapped(N)(pts.T)
+            vals = np.array(val, dtype=float).T.reshape(N, m)
+            jacs = np.array(jac, dtype=float).reshape(m, N, n).transpose(1, 0, 2)  # [J_1 | J_2 | ...]
+        else:
+            vals = np.array([np.atleast_1d(np.asarray(self._g(p), dtype=float)) for p in pts]).reshape(N, m)
+            jacs = np.array([np.asarray(self._jac(p), dtype=float).reshape(m, n) for p in pts])
+        if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(jacs))):
+            raise ValueError("g or its Jacobian is not finite at some of the points")
+        return vals, jacs
+
+    def g(self, x) -> np.ndarray:
+        """``g`` at points x (N, n) -> (N, m)."""
+        pts = check_array(x, "x", ndim=2)
+        if self._fn is not None:
+            return np.array(self._mapped(pts.shape[0])(pts.T)[0], dtype=float).T.reshape(pts.shape[0], -1)
+        return self.evaluate(pts)[0]
+
+
+@dataclass(frozen=True)
+class ComponentModels:
+    r"""Per-component affine models :math:`y \approx C_i x + b_i + n_i`, :math:`n_i \sim \mathcal N(0, R_i)`."""
+
+    C: np.ndarray  #: (M, m, n)
+    R: np.ndarray  #: (M, m, m), R + Omega_i
+    offsets: np.ndarray  #: b_i, (M, m)
+    method: str
+
+
+def linearize(meas: NonlinearMeasurement, means: np.ndarray, covs: np.ndarray,
+              method: Linearization = "unscented") -> ComponentModels:
+    """Linearize ``meas`` about each component (means (M, n), covs (M, n, n)); see the module docstring."""
+    if method not in LINEARIZATIONS:
+        raise ValueError(f"linearization must be one of {', '.join(LINEARIZATIONS)}; got {method!r}")
+    M, n = means.shape
+    m = meas.dim_meas
+    if method == "first-order":
+        vals, jacs = meas.evaluate(means)
+        offsets = vals - np.einsum("imn,in->im", jacs, means)
+        return ComponentModels(jacs, np.broadcast_to(meas.R, (M, m, m)).copy(), offsets, method)
+    # statistical linear regression with sigma points (alpha=1, beta=2, kappa=0): lambda = 0
+    root = np.sqrt(n) * psd_factor(covs)  # (M, n, n); columns are the directions
+    dirs = np.swapaxes(root, -1, -2)  # (M, n, n): row j is direction j
+    pts = np.concatenate([means[:, None, :], means[:, None, :] + dirs, means[:, None, :] - dirs], axis=1)
+    wm = np.full(2 * n + 1, 1.0 / (2 * n))
+    wm[0] = 0.0
+    wc = wm.copy()
+    wc[0] = 2.0
+    Y = meas.g(pts.reshape(-1, n)).reshape(M, 2 * n + 1, m)
+    ybar = np.einsum("j,ijm->im", wm, Y)
+    dY = Y - ybar[:, None, :]
+    dX = pts - means[:, None, :]
+    Pxy = np.einsum("j,ijn,ijm->inm", wc, dX, dY)
+    Pyy = symmetric_part(np.einsum("j,ijm,ijk->imk", wc, dY, dY))
+    # C_i = Pxy^T P_i^{-1}: solve P_i C_i^T = Pxy (least squares where some P_i is singular)
+    try:
+        Ct = np.linalg.solve(covs, Pxy)
+    except np.linalg.LinAlgError:
+        Ct = np.stack([np.linalg.lstsq(P, B, rcond=None)[0] for P, B in zip(covs, Pxy)])
+    C = np.swapaxes(Ct, -1, -2)
+    omega = symmetric_part(Pyy - C @ covs @ np.swapaxes(C, -1, -2))
+    offsets = ybar - np.einsum("imn,in->im", C, means)
+    return ComponentModels(C, meas.R + omega, offsets, method)
+
+
+def component_models(means: np.ndarray, covs: np.ndarray, meas, linearization: Linearization = "unscented"):
+    """Per-component (C_i, R_i, b_i) of the sensor: shared for a linear one, linearized otherwise.
+
+    Returns C (M, m, n), R (M, m, m) and offsets (M, m) or None (linear sensor).
+    """
+    M = means.shape[0]
+    if isinstance(meas, NonlinearMeasurement):
+        mod = linearize(meas, means, covs, linearization)
+        return mod.C, mod.R, mod.offsets
+    if not isinstance(meas, LinearMeasurement):
+        raise ValueError(f"meas must be a LinearMeasurement or NonlinearMeasurement; got {type(meas).__name__}")
+    m, n = meas.C.shape
+    return np.broadcast_to(meas.C, (M, m, n)), np.broadcast_to(meas.R, (M, m, m)), None
