@@ -69,10 +69,11 @@ def test_unscented_transform_matches_filterpy():
         (dict(filters=("gsf", "gsf")), "filters must not repeat a name"),
         (dict(dt=0.0), "dt must be a positive number"),
         (dict(noise_var=float("nan")), "noise_var must be a positive number"),
-        (dict(measure="range"), "measure must be one of full, position"),
+        (dict(measure="bearing"), "measure must be one of full, position, range, cubic"),
         (dict(rho=-1.0), "rho must be a finite number >= 0"),
         (dict(x0=(0.0, float("inf"))), "x0 must be two finite numbers"),
         (dict(steps=2.5), "steps must be an integer"),
+        (dict(linearization="second-order"), "linearization must be one of unscented, first-order"),
     ],
 )
 def test_config_validation(kwargs, pattern):
@@ -229,3 +230,17 @@ def test_cli_bad_x0_is_an_argparse_error(capsys):
     with pytest.raises(SystemExit):
         main(["duffing", "--x0", "1,2,3"])
     assert "--x0 must be two numbers" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("measure", ["range", "cubic"])
+@pytest.mark.parametrize("linearization", ["unscented", "first-order"])
+def test_nonlinear_measurements_run_every_filter(measure, linearization):
+    cfg = DuffingConfig(**SMALL, measure=measure, linearization=linearization, seed=2)
+    rec = run_trial(cfg, 0)
+    truth = np.asarray(rec["truth"])
+    g = np.sqrt(truth[1:, 0] ** 2 + truth[1:, 1] ** 2) if measure == "range" else truth[1:, 0] ** 3
+    # the measurements are g(truth) plus noise of variance 0.1 (5 sigma bound per sample)
+    assert np.all(np.abs(np.asarray(rec["measurements"])[:, 0] - g) < 5 * np.sqrt(0.1))
+    for name, tr in rec["filters"].items():
+        assert tr["failure"] is None, (name, tr["failure"])
+        assert np.all(np.isfinite(tr["means"])) and len(tr["means"]) == 3

@@ -64,7 +64,7 @@ def _cmd_duffing(args) -> int:
         config = DuffingConfig(
             steps=args.steps, dt=args.dt, x0=args.x0, particles=args.particles, components=args.components,
             measure=args.measure, noise_var=args.noise_var, filters=tuple(args.filters.split(",")), rho=args.rho,
-            pf_particles=args.pf_particles, seed=args.seed,
+            pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization,
         )
     except ValueError as exc:
         print(f"wasserstein-est duffing: {exc}", file=sys.stderr)
@@ -131,8 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"cloud size of the mixture filters (default {d.particles})")
     duf.add_argument("--components", type=int, default=d.components,
                      help=f"mixture components (default {d.components})")
-    duf.add_argument("--measure", choices=["full", "position"], default=d.measure,
-                     help="full: y = x + v (default); position: y = x1 + v")
+    duf.add_argument("--measure", choices=["full", "position", "range", "cubic"], default=d.measure,
+                     help="full: y = x + v (default); position: y = x1 + v; range: y = sqrt(x1^2 + x2^2) + v; "
+                     "cubic: y = x1^3 + v")
+    duf.add_argument("--linearization", choices=["unscented", "first-order"], default=d.linearization,
+                     help="per-component linearization of a nonlinear sensor for the mixture filters "
+                     "(default unscented)")
     duf.add_argument("--noise-var", type=float, default=d.noise_var,
                      help=f"measurement noise variance (default {d.noise_var})")
     duf.add_argument("--filters", default=",".join(FILTER_NAMES),

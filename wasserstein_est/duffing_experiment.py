@@ -28,8 +28,18 @@ from .distributions import Gaussian
 from .duffing import DEFAULT_RK4_STEP, propagate
 from .duffing_filters import FILTER_NAMES, FilterFailure, make_filter
 from .measurement import LinearMeasurement
+from .nonlinear import NonlinearMeasurement
 
-MEASUREMENTS = ("full", "position")
+MEASUREMENTS = ("full", "position", "range", "cubic")
+LINEARIZATIONS = ("unscented", "first-order")
+
+
+def _range(x):
+    return np.sqrt(x[0] ** 2 + x[1] ** 2)
+
+
+def _cubic(x):
+    return x[0] ** 3
 
 
 @dataclass(frozen=True)
@@ -41,12 +51,13 @@ class DuffingConfig:
     x0: tuple[float, float] = (0.0, 0.0)  #: nominal initial state; the prior is N(x0, I)
     particles: int = 2000  #: cloud size of the mixture filters
     components: int = 10  #: mixture components (the paper's 10)
-    measure: str = "full"  #: "full" (y = x + v) or "position" (y = x1 + v)
+    measure: str = "full"  #: "full" (y = x + v), "position" (x1 + v), "range" (|x| + v), "cubic" (x1^3 + v)
     noise_var: float = 0.1  #: measurement noise variance (the paper's 0.1)
     filters: tuple[str, ...] = FILTER_NAMES  #: which filters to run
     rho: float = 0.1  #: trust-region radius of ngsf_tr, KL(lam || lam_GSF) <= rho
     pf_particles: int = 2000  #: particles of the particle filter
     rk4_step: float = DEFAULT_RK4_STEP  #: RK4 step of the propagation, seconds
+    linearization: str = "unscented"  #: per-component linearization of a nonlinear sensor
     seed: int = 0  #: campaign seed
 
     def __post_init__(self):
@@ -68,6 +79,8 @@ class DuffingConfig:
             raise ValueError(f"rho must be a finite number >= 0; got {self.rho!r}")
         if len(self.x0) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in self.x0):
             raise ValueError(f"x0 must be two finite numbers; got {self.x0!r}")
+        if self.linearization not in LINEARIZATIONS:
+            raise ValueError(f"linearization must be one of {', '.join(LINEARIZATIONS)}; got {self.linearization!r}")
         if self.measure not in MEASUREMENTS:
             raise ValueError(f"measure must be one of {', '.join(MEASUREMENTS)}; got {self.measure!r}")
         if not self.filters:
@@ -78,7 +91,10 @@ class DuffingConfig:
         if len(set(self.filters)) != len(self.filters):
             raise ValueError(f"filters must not repeat a name; got {', '.join(self.filters)}")
 
-    def measurement(self) -> LinearMeasurement:
+    def measurement(self):
+        """The sensor: a LinearMeasurement for full/position, a NonlinearMeasurement for range/cubic."""
+        if self.measure in ("range", "cubic"):
+            return NonlinearMeasurement(_range if self.measure == "range" else _cubic, [[self.noise_var]], 2)
         C = np.eye(2) if self.measure == "full" else np.array([[1.0, 0.0]])
         return LinearMeasurement(C, self.noise_var * np.eye(C.shape[0]))
 
@@ -115,7 +131,12 @@ def simulate_truth(config: DuffingConfig, rng: np.random.Generator):
         states.append(x)
     states = np.array(states)
     noise = rng.standard_normal((config.steps, meas.dim_meas)) * math.sqrt(config.noise_var)
-    return states, states[1:] @ meas.C.T + noise
+    return states, predicted_measurement(meas, states[1:]) + noise
+
+
+def predicted_measurement(meas, x: np.ndarray) -> np.ndarray:
+    """Noise-free measurements of states x (N, 2): C x or g(x)."""
+    return meas.g(x) if isinstance(meas, NonlinearMeasurement) else x @ meas.C.T
 
 
 @dataclass
@@ -144,7 +165,8 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
     for name in config.filters:
         rng = streams[1 + FILTER_NAMES.index(name)]
         flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
-                          n_components=config.components, rho=config.rho, pf_particles=config.pf_particles)
+                          n_components=config.components, rho=config.rho, pf_particles=config.pf_particles,
+                          linearization=config.linearization)
         tr = FilterTrace()
         flt.init(prior, rng)
         for k in range(config.steps):

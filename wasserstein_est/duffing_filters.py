@@ -33,7 +33,7 @@ from .distributions import Gaussian, GaussianMixture
 from .duffing import propagate
 from .gsf import gsf_update
 from .kalman import kalman_update
-from .measurement import LinearMeasurement
+from .nonlinear import NonlinearMeasurement
 from .ngsf import NGSFFallbackWarning, ngsf_update
 from .unscented import unscented_transform
 
@@ -75,9 +75,10 @@ def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixt
 class MixtureCloudFilter:
     """Cloud -> propagate -> fit mixture -> update -> sample: the paper's loop."""
 
-    def __init__(self, name, meas: LinearMeasurement, dt, rk4_step, n_particles, n_components, rho=None):
+    def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented"):
         self.name, self.meas, self.dt, self.rk4_step = name, meas, dt, rk4_step
         self.n_particles, self.n_components, self.rho = n_particles, n_components, rho
+        self.linearization = linearization
         self.cloud = None
         self.last_prior: GaussianMixture | None = None
 
@@ -86,10 +87,11 @@ class MixtureCloudFilter:
 
     def _update(self, prior: GaussianMixture, y) -> tuple[GaussianMixture, dict]:
         if self.name == "gsf":
-            return gsf_update(prior, self.meas, y), {}
+            return gsf_update(prior, self.meas, y, linearization=self.linearization), {}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NGSFFallbackWarning)
-            r = ngsf_update(prior, self.meas, y, trust_region=self.rho if self.name == "ngsf_tr" else None)
+            r = ngsf_update(prior, self.meas, y, trust_region=self.rho if self.name == "ngsf_tr" else None,
+                            linearization=self.linearization)
         extras = {"ngsf_status": r.status, "ngsf_fallback": r.fallback, "ngsf_objective": r.objective,
                   "gsf_objective": r.gsf_objective}
         return r.posterior, extras
@@ -99,7 +101,10 @@ class MixtureCloudFilter:
         self.cloud = propagate(self.cloud, self.dt, step=self.rk4_step)
         prior = fit_mixture(self.cloud, self.n_components, int(rng.integers(2**31 - 1)))
         self.last_prior = prior
-        post, extras = self._update(prior, y)
+        try:
+            post, extras = self._update(prior, y)
+        except ValueError as exc:  # e.g. a non-finite Jacobian, a singular innovation covariance
+            raise FilterFailure(f"{self.name} update failed: {exc}") from None
         self.cloud = post.sample(self.n_particles, rng)
         return Estimate(post.mean(), post.cov(), extras, time.perf_counter() - t0)
 
@@ -109,11 +114,10 @@ class RegularizedParticleFilter:
 
     name = "pf"
 
-    def __init__(self, meas: LinearMeasurement, dt, rk4_step, n_particles):
+    def __init__(self, meas, dt, rk4_step, n_particles):
         self.meas, self.dt, self.rk4_step, self.n = meas, dt, rk4_step, n_particles
         self.particles = None
-        L = np.linalg.cholesky(meas.R)  # R positive definite is required by the likelihood
-        self._L = L
+        self._L = np.linalg.cholesky(meas.R)  # R positive definite is required by the likelihood
 
     def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
         self.particles = prior.sample(self.n, rng)
@@ -121,7 +125,8 @@ class RegularizedParticleFilter:
     def step(self, y, rng: np.random.Generator) -> Estimate:
         t0 = time.perf_counter()
         x = propagate(self.particles, self.dt, step=self.rk4_step)
-        z = np.linalg.solve(self._L, (y - x @ self.meas.C.T).T)
+        predicted = self.meas.g(x) if isinstance(self.meas, NonlinearMeasurement) else x @ self.meas.C.T
+        z = np.linalg.solve(self._L, (y - predicted).T)
         logw = -0.5 * np.sum(z**2, axis=0)
         logw -= np.logaddexp.reduce(logw)
         w = np.exp(logw)
@@ -141,11 +146,12 @@ class RegularizedParticleFilter:
 
 
 class UnscentedKalmanFilter:
-    """UKF: unscented prediction through the Duffing flow, Kalman update (linear measurement)."""
+    """UKF: unscented prediction through the Duffing flow; Kalman update, or for a nonlinear
+    sensor the unscented (statistical-linearization) update, which is the UKF's."""
 
     name = "ukf"
 
-    def __init__(self, meas: LinearMeasurement, dt, rk4_step):
+    def __init__(self, meas, dt, rk4_step):
         self.meas, self.dt, self.rk4_step = meas, dt, rk4_step
         self.belief: Gaussian | None = None
 
@@ -158,17 +164,17 @@ class UnscentedKalmanFilter:
                                         self.belief.cov)
         try:
             pred = Gaussian(mean, cov)
-            self.belief = kalman_update(pred, self.meas, y)
+            self.belief = kalman_update(pred, self.meas, y, linearization="unscented")
         except ValueError as exc:
             raise FilterFailure(f"UKF update failed: {exc}") from None
         return Estimate(self.belief.mean, self.belief.cov, {}, time.perf_counter() - t0)
 
 
-def make_filter(name: str, meas: LinearMeasurement, *, dt, rk4_step, n_particles, n_components, rho,
-                pf_particles):
+def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho, pf_particles,
+                linearization="unscented"):
     """Build the filter called ``name`` (one of :data:`FILTER_NAMES`)."""
     if name in ("gsf", "ngsf", "ngsf_tr"):
-        return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho)
+        return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization)
     if name == "pf":
         return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles)
     if name == "ukf":
