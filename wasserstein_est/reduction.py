@@ -1,0 +1,99 @@
+r"""Gaussian-mixture reduction: pruning, then moment-preserving merging by Runnalls' criterion.
+
+Merging components :math:`i, j` into one with the same weight, mean and covariance,
+
+.. math::
+
+    \lambda = \lambda_i + \lambda_j, \quad \mu = (\lambda_i\mu_i + \lambda_j\mu_j)/\lambda, \quad
+    P = \frac{\lambda_i P_i + \lambda_j P_j}{\lambda} + \frac{\lambda_i\lambda_j}{\lambda^2}(\mu_i-\mu_j)(\mu_i-\mu_j)^T,
+
+costs at most (Runnalls 2007, an upper bound on the KL divergence it causes)
+
+.. math:: B_{ij} = \tfrac12\left[\lambda\log\det P - \lambda_i\log\det P_i - \lambda_j\log\det P_j\right];
+
+the cheapest pair is merged until at most ``max_components`` remain.  The
+reduction's cost is reported as the mixture-Wasserstein distance between the
+mixture before and after (:func:`~wasserstein_est.mixture_w2.w2_mixture`).
+
+References
+----------
+A. R. Runnalls, "Kullback-Leibler approach to Gaussian mixture reduction",
+IEEE Trans. Aerospace and Electronic Systems 43(3), 2007.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .distributions import GaussianMixture
+from .linalg import symmetric_part
+from .mixture_w2 import w2_mixture
+
+
+@dataclass(frozen=True)
+class ReductionResult:
+    mixture: GaussianMixture  #: the reduced mixture
+    w2_cost: float | None  #: MW2(original, reduced); None when not computed
+    n_pruned: int  #: components dropped for weight below the threshold
+    n_merged: int  #: merges performed
+
+
+def _merge(w, mu, P, i, j):
+    wij = w[i] + w[j]
+    m = (w[i] * mu[i] + w[j] * mu[j]) / wij
+    d = mu[i] - mu[j]
+    C = (w[i] * P[i] + w[j] * P[j]) / wij + (w[i] * w[j] / wij**2) * np.outer(d, d)
+    return wij, m, symmetric_part(C)
+
+
+def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below: float = 0.0,
+                   cost_metric: bool = True) -> ReductionResult:
+    """Prune components with weight below ``prune_below``, then merge by Runnalls' criterion.
+
+    Pruning renormalizes the remaining weights (explicitly, and counted in
+    ``n_pruned``).  Needs positive-definite component covariances.
+
+    Raises
+    ------
+    ValueError
+        On a non-positive ``max_components``, a ``prune_below`` that would
+        remove every component, or a singular covariance.
+    """
+    if isinstance(max_components, bool) or not isinstance(max_components, (int, np.integer)) or max_components < 1:
+        raise ValueError(f"max_components must be a positive integer; got {max_components!r}")
+    if not (0.0 <= prune_below < 1.0):
+        raise ValueError(f"prune_below must be in [0, 1); got {prune_below!r}")
+    keep = mixture.weights >= prune_below
+    if not np.any(keep):
+        raise ValueError(f"prune_below={prune_below} removes every component (largest weight {mixture.weights.max():.3g})")
+    w = mixture.weights[keep] / mixture.weights[keep].sum()
+    mu, P = list(mixture.means[keep]), list(mixture.covs[keep])
+    w = list(w)
+    sign, logdet = np.linalg.slogdet(np.array(P))
+    if np.any(sign <= 0):
+        raise ValueError("reduce_mixture needs positive-definite covariances; a component covariance is singular")
+    logdet = list(logdet)
+    n_merged = 0
+    while len(w) > max_components:
+        best, pair, merged = np.inf, None, None
+        for i in range(len(w)):
+            for j in range(i + 1, len(w)):
+                wij, m, C = _merge(w, mu, P, i, j)
+                cost = 0.5 * (wij * np.linalg.slogdet(C)[1] - w[i] * logdet[i] - w[j] * logdet[j])
+                if cost < best:
+                    best, pair, merged = cost, (i, j), (wij, m, C)
+        i, j = pair
+        for lst in (w, mu, P, logdet):
+            del lst[j]
+        w[i], mu[i], P[i] = merged
+        logdet[i] = np.linalg.slogdet(merged[2])[1]
+        n_merged += 1
+    weights = np.array(w)
+    reduced = GaussianMixture._trusted(weights / weights.sum(), np.array(mu), np.array(P))
+    if n_merged == 0 and np.all(keep):
+        cost = 0.0  # nothing changed
+    else:
+        cost = w2_mixture(mixture, reduced) if cost_metric else None
+    return ReductionResult(reduced, cost, int(np.sum(~keep)), n_merged)
