@@ -114,3 +114,22 @@ def test_nonlinear_measurement_validation():
         we.gsf_update(mix, meas, [1.0])
     with pytest.raises(ValueError, match="linearization must be one of first-order, unscented"):
         we.gsf_update(we.GaussianMixture([1.0], np.ones((1, 2)), np.eye(2)[None]), meas, [1.0], linearization="x")
+
+
+@pytest.mark.parametrize("nonlinear", [False, True])
+def test_batched_updates_equal_the_loop(nonlinear):
+    rng = np.random.default_rng(5)
+    mix = we.GaussianMixture(*random_mixture_arrays(rng, 6, 2))
+    meas = NonlinearMeasurement(RANGE, [[0.1]], 2) if nonlinear else we.LinearMeasurement([[1.0, 0.5]], [[0.1]])
+    Y = rng.standard_normal((40, 1)) + 2.0
+    batch = we.gsf_update_batch(mix, meas, Y)
+    for y, b in zip(Y, batch):
+        ref = we.gsf_update(mix, meas, y)
+        np.testing.assert_allclose(b.weights, ref.weights, rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(b.means, ref.means, rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(b.covs, ref.covs, rtol=1e-11, atol=1e-14)
+    g = mix.component(0)
+    for y, k in zip(Y[:5], we.kalman_update_batch(g, meas, Y[:5])):
+        np.testing.assert_allclose(k.mean, we.kalman_update(g, meas, y).mean, rtol=1e-11, atol=1e-13)
+    with pytest.raises(ValueError, match=r"Y must have shape \(\*, 1\)"):
+        we.gsf_update_batch(mix, meas, np.zeros((3, 2)))

@@ -9,8 +9,12 @@ convex upper bound (Theorem 2), and the non-convex nGSF.
 
 from ._validation import RepairWarning
 from .distributions import Gaussian, GaussianMixture
-from .gsf import GSFStep, gsf_step, gsf_update
-from .kalman import KalmanStep, gain_update, kalman_gain, kalman_step, kalman_update
+from .gsf import GSFStep, gsf_step, gsf_update, gsf_update_batch
+from .kalman import KalmanStep, gain_update, kalman_gain, kalman_step, kalman_update, kalman_update_batch
+from .mixture_noise import mixture_noise_update
+from .mixture_w2 import w2_mixture
+from .nonlinear import NonlinearMeasurement, linearize
+from .reduction import reduce_mixture
 from .measurement import LinearMeasurement
 from .objectives import (
     component_costs,
@@ -41,6 +45,13 @@ __all__ = [
     "gain_update",
     "gsf_step",
     "gsf_update",
+    "gsf_update_batch",
+    "kalman_update_batch",
+    "linearize",
+    "mixture_noise_update",
+    "NonlinearMeasurement",
+    "reduce_mixture",
+    "w2_mixture",
     "kalman_gain",
     "kalman_step",
     "kalman_update",

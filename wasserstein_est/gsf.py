@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from .distributions import GaussianMixture
-from .kalman import CovarianceForm, LinearUpdateBatch, linear_update_batch
+from ._validation import check_array
+from .kalman import CovarianceForm, LinearUpdateBatch, linear_update_batch, measurement_batch
 from .measurement import LinearMeasurement
 from .nonlinear import Linearization, NonlinearMeasurement, component_models
 
@@ -127,3 +128,22 @@ def gsf_update(
         covariance that is not positive definite (naming the component).
     """
     return gsf_step(prior_mixture, meas, y, covariance_form=covariance_form, linearization=linearization).posterior
+
+
+def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: Linearization = "unscented"):
+    """:func:`gsf_update` for a batch of measurements ``Y`` (T, m) with the same prior.
+
+    Gains and covariances are computed once and the T updates are vectorized;
+    returns a list of T posterior mixtures (their covariance arrays are shared).
+    """
+    _check_mixture_pair(prior_mixture, meas)
+    Yv = check_array(Y, "Y", shape=(None, meas.dim_meas))
+    C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
+    _, covs, means, loglik = measurement_batch(prior_mixture.means, prior_mixture.covs, C, R, Yv, offsets=offsets)
+    log_prior = np.log(prior_mixture.weights, out=np.full(prior_mixture.n_components, -np.inf),
+                        where=prior_mixture.weights > 0)
+    unnorm = log_prior[None] + loglik
+    w = np.exp(unnorm - np.logaddexp.reduce(unnorm, axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    covs = covs.copy()
+    return [GaussianMixture._trusted(w[t], means[t], covs) for t in range(Yv.shape[0])]

@@ -212,3 +212,41 @@ def gain_update(prior: Gaussian, meas: LinearMeasurement, y, H) -> Gaussian:
     mean = prior.mean + Hm @ (yv - meas.C @ prior.mean)
     cov = joseph_covariance(prior.cov[None], Hm[None], meas.C, meas.R)[0]
     return Gaussian._trusted(mean, cov)
+
+
+def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation covariance C P_i C^T + R"):
+    r"""Updates of the same components for T measurements at once (Monte Carlo campaigns).
+
+    The gains and posterior covariances do not depend on ``y``, so they are
+    computed once; the innovations :math:`\nu_{ti} = y_t - C_i x_i - b_i`, the
+    means and the log-likelihoods are batched over (T, M).
+
+    Returns
+    -------
+    gains (M, n, m), post_covs (M, n, n), post_means (T, M, n), log_likelihoods (T, M)
+    """
+    S = innovation_covariance(covs, C, R)
+    L = cholesky_or_raise(S, name, indexed=covs.shape[0] > 1)
+    CP = C @ covs
+    gains = np.swapaxes(chol_solve(L, CP), -1, -2)
+    post_covs = joseph_covariance(covs, gains, C, R)
+    predicted = np.einsum("...jk,...k->...j", C, means)
+    if offsets is not None:
+        predicted = predicted + offsets
+    nu = Y[:, None, :] - predicted[None]  # (T, M, m)
+    z = np.linalg.solve(L, np.transpose(nu, (1, 2, 0)))  # (M, m, T)
+    maha = np.sum(z**2, axis=1).T  # (T, M)
+    m = C.shape[-2]
+    loglik = -0.5 * (maha + chol_logdet(L)[None] + m * _LOG_2PI)
+    post_means = means[None] + np.einsum("ijk,tik->tij", gains, nu)
+    return gains, post_covs, post_means, loglik
+
+
+def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unscented") -> list[Gaussian]:
+    """:func:`kalman_update` for a batch of measurements ``Y`` (T, m): one posterior per row."""
+    _check_pair(prior, meas, allow_nonlinear=True)
+    Yv = check_array(Y, "Y", shape=(None, meas.dim_meas))
+    C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization)
+    _, covs, means, _ = measurement_batch(prior.mean[None], prior.cov[None], C, R, Yv, offsets=offsets,
+                                          name="innovation covariance C P C^T + R")
+    return [Gaussian._trusted(means[t, 0], covs[0]) for t in range(Yv.shape[0])]
