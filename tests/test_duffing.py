@@ -244,3 +244,17 @@ def test_nonlinear_measurements_run_every_filter(measure, linearization):
     for name, tr in rec["filters"].items():
         assert tr["failure"] is None, (name, tr["failure"])
         assert np.all(np.isfinite(tr["means"])) and len(tr["means"]) == 3
+
+
+def test_mixture_noise_campaign_adds_the_mixture_noise_gsf():
+    cfg = DuffingConfig(**SMALL, noise="mixture", seed=1)
+    assert cfg.filters[-1] == "gsf_mix"
+    rec = run_trial(cfg, 0)
+    for name, tr in rec["filters"].items():
+        assert tr["failure"] is None, (name, tr["failure"])
+    # noise of the measurements: a 90/10 mixture, so the sample has heavier tails than N(0, 0.1)
+    np.testing.assert_allclose(cfg.noise_covariance(), (0.9 * 0.1 + 0.1 * 2.0) * np.eye(2))
+    with pytest.raises(ValueError, match="noise must be one of gaussian, mixture"):
+        DuffingConfig(noise="laplace")
+    with pytest.raises(ValueError, match=r"outlier_prob must be in \(0, 1\)"):
+        DuffingConfig(noise="mixture", outlier_prob=1.5)

@@ -63,7 +63,8 @@ def _cmd_duffing(args) -> int:
     try:
         config = DuffingConfig(
             steps=args.steps, dt=args.dt, x0=args.x0, particles=args.particles, components=args.components,
-            measure=args.measure, noise_var=args.noise_var, filters=tuple(args.filters.split(",")), rho=args.rho,
+            measure=args.measure, noise_var=args.noise_var,
+            filters=tuple(args.filters.split(",")) if args.filters else None, rho=args.rho, noise=args.noise,
             pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization,
         )
     except ValueError as exc:
@@ -139,8 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
                      "(default unscented)")
     duf.add_argument("--noise-var", type=float, default=d.noise_var,
                      help=f"measurement noise variance (default {d.noise_var})")
-    duf.add_argument("--filters", default=",".join(FILTER_NAMES),
-                     help=f"comma-separated subset of {','.join(FILTER_NAMES)} (default: all)")
+    duf.add_argument("--filters", default=None,
+                     help=f"comma-separated subset of {','.join(FILTER_NAMES)} (default: gsf,ngsf,ngsf_tr,pf,ukf, "
+                     "and gsf_mix with --noise mixture)")
+    duf.add_argument("--noise", choices=["gaussian", "mixture"], default=d.noise,
+                     help="gaussian: v ~ N(0, noise_var I) (default); mixture: 90%% N(0, noise_var I) + "
+                     "10%% N(0, 2 I) outliers")
     duf.add_argument("--rho", type=float, default=d.rho,
                      help=f"trust region of ngsf_tr: KL(lam || lam_GSF) <= rho (default {d.rho})")
     duf.add_argument("--pf-particles", type=int, default=d.pf_particles,

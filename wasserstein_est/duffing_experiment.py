@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .distributions import Gaussian
+from .distributions import Gaussian, GaussianMixture
 from .duffing import DEFAULT_RK4_STEP, propagate
 from .duffing_filters import FILTER_NAMES, FilterFailure, make_filter
 from .measurement import LinearMeasurement
@@ -32,6 +32,8 @@ from .nonlinear import NonlinearMeasurement
 
 MEASUREMENTS = ("full", "position", "range", "cubic")
 LINEARIZATIONS = ("unscented", "first-order")
+NOISES = ("gaussian", "mixture")
+DEFAULT_FILTERS = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf")
 
 
 def _range(x):
@@ -53,14 +55,28 @@ class DuffingConfig:
     components: int = 10  #: mixture components (the paper's 10)
     measure: str = "full"  #: "full" (y = x + v), "position" (x1 + v), "range" (|x| + v), "cubic" (x1^3 + v)
     noise_var: float = 0.1  #: measurement noise variance (the paper's 0.1)
-    filters: tuple[str, ...] = FILTER_NAMES  #: which filters to run
+    filters: tuple[str, ...] | None = None  #: which filters; default DEFAULT_FILTERS (+ gsf_mix with mixture noise)
     rho: float = 0.1  #: trust-region radius of ngsf_tr, KL(lam || lam_GSF) <= rho
     pf_particles: int = 2000  #: particles of the particle filter
     rk4_step: float = DEFAULT_RK4_STEP  #: RK4 step of the propagation, seconds
     linearization: str = "unscented"  #: per-component linearization of a nonlinear sensor
+    noise: str = "gaussian"  #: "gaussian": N(0, noise_var I); "mixture": outliers, see outlier_*
+    outlier_prob: float = 0.1  #: mixture noise: weight of the outlier component
+    outlier_var: float = 2.0  #: mixture noise: variance of the outlier component
     seed: int = 0  #: campaign seed
 
     def __post_init__(self):
+        if self.filters is None:
+            extra = ("gsf_mix",) if self.noise == "mixture" else ()
+            object.__setattr__(self, "filters", DEFAULT_FILTERS + extra)
+        else:
+            object.__setattr__(self, "filters", tuple(self.filters))
+        if self.noise not in NOISES:
+            raise ValueError(f"noise must be one of {', '.join(NOISES)}; got {self.noise!r}")
+        if not (isinstance(self.outlier_prob, (int, float)) and 0 < self.outlier_prob < 1):
+            raise ValueError(f"outlier_prob must be in (0, 1); got {self.outlier_prob!r}")
+        if not (isinstance(self.outlier_var, (int, float)) and math.isfinite(self.outlier_var) and self.outlier_var > 0):
+            raise ValueError(f"outlier_var must be a positive number; got {self.outlier_var!r}")
         _check_int("steps", self.steps, 1)
         _check_int("particles", self.particles, 1)
         _check_int("components", self.components, 1)
@@ -91,12 +107,37 @@ class DuffingConfig:
         if len(set(self.filters)) != len(self.filters):
             raise ValueError(f"filters must not repeat a name; got {', '.join(self.filters)}")
 
-    def measurement(self):
-        """The sensor: a LinearMeasurement for full/position, a NonlinearMeasurement for range/cubic."""
+    def measurement(self, R=None):
+        """The sensor with Gaussian noise: covariance ``R``, by default the noise's own covariance
+        (moment-matched, ``(1 - p) noise_var + p outlier_var``, for mixture noise).
+
+        A LinearMeasurement for full/position, a NonlinearMeasurement for range/cubic.
+        """
+        m = 2 if self.measure == "full" else 1
+        R = self.noise_covariance() if R is None else R
         if self.measure in ("range", "cubic"):
-            return NonlinearMeasurement(_range if self.measure == "range" else _cubic, [[self.noise_var]], 2)
+            return NonlinearMeasurement(_range if self.measure == "range" else _cubic, R, 2)
         C = np.eye(2) if self.measure == "full" else np.array([[1.0, 0.0]])
-        return LinearMeasurement(C, self.noise_var * np.eye(C.shape[0]))
+        return LinearMeasurement(C, R)
+
+    def dim_meas(self) -> int:
+        return 2 if self.measure == "full" else 1
+
+    def noise_covariance(self) -> np.ndarray:
+        """Covariance of the measurement noise (moment-matched for mixture noise)."""
+        var = self.noise_var
+        if self.noise == "mixture":
+            var = (1 - self.outlier_prob) * self.noise_var + self.outlier_prob * self.outlier_var
+        return var * np.eye(self.dim_meas())
+
+    def noise_mixture(self) -> GaussianMixture:
+        """The measurement noise as a mixture (one component for Gaussian noise)."""
+        m = self.dim_meas()
+        if self.noise == "gaussian":
+            return GaussianMixture([1.0], np.zeros((1, m)), (self.noise_var * np.eye(m))[None])
+        p = self.outlier_prob
+        return GaussianMixture([1 - p, p], np.zeros((2, m)),
+                               np.stack([self.noise_var * np.eye(m), self.outlier_var * np.eye(m)]))
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -130,7 +171,7 @@ def simulate_truth(config: DuffingConfig, rng: np.random.Generator):
         x = propagate(x, config.dt, step=config.rk4_step)
         states.append(x)
     states = np.array(states)
-    noise = rng.standard_normal((config.steps, meas.dim_meas)) * math.sqrt(config.noise_var)
+    noise = config.noise_mixture().sample(config.steps, rng)
     return states, predicted_measurement(meas, states[1:]) + noise
 
 
@@ -166,7 +207,8 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
         rng = streams[1 + FILTER_NAMES.index(name)]
         flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
                           n_components=config.components, rho=config.rho, pf_particles=config.pf_particles,
-                          linearization=config.linearization)
+                          linearization=config.linearization, noise=config.noise_mixture(),
+                          noiseless=config.measurement(R=np.zeros((meas.dim_meas, meas.dim_meas))))
         tr = FilterTrace()
         flt.init(prior, rng)
         for k in range(config.steps):

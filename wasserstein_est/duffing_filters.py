@@ -11,8 +11,14 @@ through the Duffing dynamics and updates it with the measurement:
   Gaussian kernel jitter of Silverman bandwidth scaled by the weighted
   covariance: the dynamics have no process noise, so plain resampling would
   collapse the cloud).
-- ``ukf``: an unscented Kalman filter; the measurement is linear, so its
-  update is the Kalman update.
+- ``ukf``: an unscented Kalman filter; for a linear sensor its update is the
+  Kalman update.
+- ``gsf_mix``: the GSF with the measurement noise modelled as a Gaussian
+  mixture (:func:`~wasserstein_est.mixture_noise.mixture_noise_update`),
+  reduced back to ``components`` after each update.
+
+Under mixture noise the particle filter uses the exact mixture likelihood;
+the other filters assume Gaussian noise with the moment-matched covariance.
 
 Every ``step`` returns the posterior mean and covariance (moment-matched for
 mixtures) and filter-specific extras.  A filter that cannot continue raises
@@ -34,10 +40,11 @@ from .duffing import propagate
 from .gsf import gsf_update
 from .kalman import kalman_update
 from .nonlinear import NonlinearMeasurement
+from .mixture_noise import mixture_noise_update
 from .ngsf import NGSFFallbackWarning, ngsf_update
 from .unscented import unscented_transform
 
-FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf")
+FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf", "gsf_mix")
 
 
 class FilterFailure(RuntimeError):
@@ -75,10 +82,11 @@ def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixt
 class MixtureCloudFilter:
     """Cloud -> propagate -> fit mixture -> update -> sample: the paper's loop."""
 
-    def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented"):
+    def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented",
+                 noise=None, noiseless=None):
         self.name, self.meas, self.dt, self.rk4_step = name, meas, dt, rk4_step
         self.n_particles, self.n_components, self.rho = n_particles, n_components, rho
-        self.linearization = linearization
+        self.linearization, self.noise, self.noiseless = linearization, noise, noiseless
         self.cloud = None
         self.last_prior: GaussianMixture | None = None
 
@@ -88,6 +96,10 @@ class MixtureCloudFilter:
     def _update(self, prior: GaussianMixture, y) -> tuple[GaussianMixture, dict]:
         if self.name == "gsf":
             return gsf_update(prior, self.meas, y, linearization=self.linearization), {}
+        if self.name == "gsf_mix":
+            st = mixture_noise_update(prior, self.noiseless, self.noise, y, max_components=self.n_components,
+                                      linearization=self.linearization)
+            return st.posterior, {"reduction_w2": st.reduction_w2}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NGSFFallbackWarning)
             r = ngsf_update(prior, self.meas, y, trust_region=self.rho if self.name == "ngsf_tr" else None,
@@ -114,10 +126,11 @@ class RegularizedParticleFilter:
 
     name = "pf"
 
-    def __init__(self, meas, dt, rk4_step, n_particles):
+    def __init__(self, meas, dt, rk4_step, n_particles, noise: GaussianMixture | None = None):
         self.meas, self.dt, self.rk4_step, self.n = meas, dt, rk4_step, n_particles
         self.particles = None
-        self._L = np.linalg.cholesky(meas.R)  # R positive definite is required by the likelihood
+        # the likelihood: the noise mixture when given (exact), else N(0, R) (R positive definite)
+        self.noise = noise if noise is not None else GaussianMixture([1.0], np.zeros((1, meas.dim_meas)), meas.R[None])
 
     def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
         self.particles = prior.sample(self.n, rng)
@@ -126,9 +139,8 @@ class RegularizedParticleFilter:
         t0 = time.perf_counter()
         x = propagate(self.particles, self.dt, step=self.rk4_step)
         predicted = self.meas.g(x) if isinstance(self.meas, NonlinearMeasurement) else x @ self.meas.C.T
-        z = np.linalg.solve(self._L, (y - predicted).T)
-        logw = -0.5 * np.sum(z**2, axis=0)
-        logw -= np.logaddexp.reduce(logw)
+        logw = self.noise.logpdf(y - predicted)
+        logw = logw - np.logaddexp.reduce(logw)
         w = np.exp(logw)
         w /= w.sum()
         mean = w @ x
@@ -171,12 +183,17 @@ class UnscentedKalmanFilter:
 
 
 def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho, pf_particles,
-                linearization="unscented"):
-    """Build the filter called ``name`` (one of :data:`FILTER_NAMES`)."""
-    if name in ("gsf", "ngsf", "ngsf_tr"):
-        return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization)
+                linearization="unscented", noise=None, noiseless=None):
+    """Build the filter called ``name`` (one of :data:`FILTER_NAMES`).
+
+    ``noise`` is the measurement noise as a mixture (used by ``pf`` and
+    ``gsf_mix``); ``noiseless`` the sensor with zero noise covariance (``gsf_mix``).
+    """
+    if name in ("gsf", "ngsf", "ngsf_tr", "gsf_mix"):
+        return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization,
+                                  noise, noiseless)
     if name == "pf":
-        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles)
+        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise)
     if name == "ukf":
         return UnscentedKalmanFilter(meas, dt, rk4_step)
     raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTER_NAMES)}")

@@ -111,9 +111,10 @@ def write_metrics_csv(records: list[dict], path: Path) -> None:
 
 # ---------------------------------------------------------------- figures
 
-_COLORS = {"gsf": "tab:blue", "ngsf": "tab:red", "ngsf_tr": "tab:orange", "pf": "tab:green", "ukf": "tab:purple"}
+_COLORS = {"gsf": "tab:blue", "ngsf": "tab:red", "ngsf_tr": "tab:orange", "pf": "tab:green", "ukf": "tab:purple",
+           "gsf_mix": "tab:cyan"}
 _LABELS = {"gsf": "GSF", "ngsf": "nGSF (paper)", "ngsf_tr": "nGSF, trust region", "pf": "particle filter",
-           "ukf": "UKF"}
+           "ukf": "UKF", "gsf_mix": "GSF, mixture-noise model"}
 
 
 def _ellipse(ax, mean, cov, color, alpha=0.8):
