@@ -258,3 +258,19 @@ def test_mixture_noise_campaign_adds_the_mixture_noise_gsf():
         DuffingConfig(noise="laplace")
     with pytest.raises(ValueError, match=r"outlier_prob must be in \(0, 1\)"):
         DuffingConfig(noise="mixture", outlier_prob=1.5)
+
+
+def test_reference_particle_filter_metric():
+    cfg = DuffingConfig(**SMALL, filters=("gsf", "pf", "ukf"), reference_particles=2000, seed=3)
+    rec = run_trial(cfg, 0)
+    rows = [r for r in step_metrics(rec) if r["status"] == "ok"]
+    vals = [r["w2_to_reference"] for r in rows]
+    assert len(vals) == 9 and all(isinstance(v, float) and 0 <= v < 5 for v in vals)
+    s = summarize([rec], cfg)
+    assert all("mean_w2_to_reference" in f for f in s["filters"].values())
+    # the metric does not change the filters' own numbers
+    plain = run_trial(DuffingConfig(**SMALL, filters=("gsf", "pf", "ukf"), seed=3), 0)
+    for name in ("gsf", "pf", "ukf"):
+        assert plain["filters"][name]["means"] == rec["filters"][name]["means"]
+    with pytest.raises(ValueError, match="reference_particles"):
+        DuffingConfig(reference_particles=5)

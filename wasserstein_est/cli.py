@@ -65,6 +65,7 @@ def _cmd_duffing(args) -> int:
             steps=args.steps, dt=args.dt, x0=args.x0, particles=args.particles, components=args.components,
             measure=args.measure, noise_var=args.noise_var,
             filters=tuple(args.filters.split(",")) if args.filters else None, rho=args.rho, noise=args.noise,
+            reference_particles=args.reference_particles,
             pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization,
         )
     except ValueError as exc:
@@ -150,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"trust region of ngsf_tr: KL(lam || lam_GSF) <= rho (default {d.rho})")
     duf.add_argument("--pf-particles", type=int, default=d.pf_particles,
                      help=f"particles of the particle filter (default {d.pf_particles})")
+    duf.add_argument("--reference-particles", type=int, default=d.reference_particles,
+                     help="run a reference particle filter this large and report each filter's mixture-W2 "
+                     "distance to it per step (default 0: off)")
     duf.add_argument("--trials", type=int, default=1, help="independent Monte Carlo trials (default 1)")
     duf.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     duf.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://host:port")

@@ -12,7 +12,15 @@ the truth (:math:`E\|X - x\|^2`), nGSF's solver status, and the time.
 
 Randomness: trial ``t`` of a campaign seeded ``seed`` uses the streams
 ``SeedSequence(seed, spawn_key=(t,)).spawn(1 + len(FILTER_NAMES))``: stream 0
-for the truth and measurements, stream ``1 + k`` for filter ``FILTER_NAMES[k]``.
+for the truth and measurements, stream ``1 + k`` for filter ``FILTER_NAMES[k]``,
+and the last for the reference particle filter of the distribution-level metric.
+
+Distribution-level metric (``reference_particles > 0``): a regularized particle
+filter with that many particles is run as the reference posterior, fitted by a
+``components``-mixture at every step; each filter's belief (its posterior
+mixture; the PF's cloud fitted the same way; the UKF's Gaussian) is compared
+with it by the mixture-Wasserstein distance
+(:func:`~wasserstein_est.mixture_w2.w2_mixture`), recorded as ``w2_to_reference``.
 The numbers are therefore the same whatever the worker count, the engine,
 or which subset of filters is run.
 """
@@ -26,7 +34,8 @@ import numpy as np
 
 from .distributions import Gaussian, GaussianMixture
 from .duffing import DEFAULT_RK4_STEP, propagate
-from .duffing_filters import FILTER_NAMES, FilterFailure, make_filter
+from .duffing_filters import FILTER_NAMES, FilterFailure, RegularizedParticleFilter, make_filter
+from .mixture_w2 import w2_mixture
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
 
@@ -63,6 +72,7 @@ class DuffingConfig:
     noise: str = "gaussian"  #: "gaussian": N(0, noise_var I); "mixture": outliers, see outlier_*
     outlier_prob: float = 0.1  #: mixture noise: weight of the outlier component
     outlier_var: float = 2.0  #: mixture noise: variance of the outlier component
+    reference_particles: int = 0  #: > 0: run a reference PF this large and report W2 of each belief to it
     seed: int = 0  #: campaign seed
 
     def __post_init__(self):
@@ -82,6 +92,10 @@ class DuffingConfig:
         _check_int("components", self.components, 1)
         _check_int("pf_particles", self.pf_particles, 2)
         _check_int("seed", self.seed, 0)
+        _check_int("reference_particles", self.reference_particles, 0)
+        if 0 < self.reference_particles < self.components:
+            raise ValueError(f"reference_particles ({self.reference_particles}) must be 0 or at least components "
+                             f"({self.components})")
         if self.components > self.particles:
             raise ValueError(
                 f"components ({self.components}) must not exceed particles ({self.particles}): "
@@ -159,7 +173,8 @@ def _check_int(name, v, lo):
 def trial_streams(seed: int, trial: int) -> list[np.random.Generator]:
     """The independent random streams of one trial (see the module docstring)."""
     ss = np.random.SeedSequence(seed, spawn_key=(trial,))
-    return [np.random.default_rng(s) for s in ss.spawn(1 + len(FILTER_NAMES))]
+    # spawned children depend only on their index, so the reference stream (last) changes no other
+    return [np.random.default_rng(s) for s in ss.spawn(2 + len(FILTER_NAMES))]
 
 
 def simulate_truth(config: DuffingConfig, rng: np.random.Generator):
@@ -171,7 +186,10 @@ def simulate_truth(config: DuffingConfig, rng: np.random.Generator):
         x = propagate(x, config.dt, step=config.rk4_step)
         states.append(x)
     states = np.array(states)
-    noise = config.noise_mixture().sample(config.steps, rng)
+    if config.noise == "gaussian":
+        noise = rng.standard_normal((config.steps, meas.dim_meas)) * math.sqrt(config.noise_var)
+    else:
+        noise = config.noise_mixture().sample(config.steps, rng)
     return states, predicted_measurement(meas, states[1:]) + noise
 
 
@@ -203,12 +221,14 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
     meas = config.measurement()
     prior = Gaussian(np.asarray(config.x0, float), np.eye(2))
     record = {"trial": trial, "truth": states.tolist(), "measurements": ys.tolist(), "filters": {}}
+    reference = _reference_beliefs(config, prior, meas, ys, streams[-1]) if config.reference_particles else None
     for name in config.filters:
         rng = streams[1 + FILTER_NAMES.index(name)]
         flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
                           n_components=config.components, rho=config.rho, pf_particles=config.pf_particles,
                           linearization=config.linearization, noise=config.noise_mixture(),
-                          noiseless=config.measurement(R=np.zeros((meas.dim_meas, meas.dim_meas))))
+                          noiseless=config.measurement(R=np.zeros((meas.dim_meas, meas.dim_meas))),
+                          belief_components=config.components if reference else 0)
         tr = FilterTrace()
         flt.init(prior, rng)
         for k in range(config.steps):
@@ -217,6 +237,9 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
             except FilterFailure as exc:
                 tr.failure, tr.failed_at = str(exc), k
                 break
+            if reference is not None:
+                est.extras["w2_to_reference"] = (w2_mixture(est.belief, reference[k])
+                                                 if reference[k] is not None else None)
             tr.means.append(est.mean.tolist())
             tr.covs.append(est.cov.tolist())
             tr.seconds.append(est.seconds)
@@ -227,6 +250,21 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
             progress(config.steps - tr.failed_at)
         record["filters"][name] = asdict(tr)
     return record
+
+
+def _reference_beliefs(config, prior, meas, ys, rng) -> list:
+    """Fitted mixtures of a large reference particle filter, one per step (None after a failure)."""
+    ref = RegularizedParticleFilter(meas, config.dt, config.rk4_step, config.reference_particles,
+                                    config.noise_mixture(), belief_components=config.components)
+    ref.init(prior, rng)
+    out = []
+    for k in range(config.steps):
+        try:
+            out.append(ref.step(ys[k], rng).belief)
+        except FilterFailure:
+            out.extend([None] * (config.steps - k))
+            break
+    return out
 
 
 def step_metrics(record: dict) -> list[dict]:
@@ -248,6 +286,7 @@ def step_metrics(record: dict) -> list[dict]:
                 "trace_P": float(np.trace(P)), "w2sq_to_truth": float(np.trace(P) + e @ e),
                 "std_x1": float(np.sqrt(P[0, 0])), "std_x2": float(np.sqrt(P[1, 1])),
                 "ngsf_status": ex.get("ngsf_status", ""), "ngsf_objective": ex.get("ngsf_objective", ""),
+                "w2_to_reference": ex.get("w2_to_reference", ""),
                 "seconds": tr["seconds"][k],
             })
         if tr["failure"] is not None:

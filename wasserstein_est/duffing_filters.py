@@ -59,6 +59,7 @@ class Estimate:
     cov: np.ndarray
     extras: dict = field(default_factory=dict)
     seconds: float = 0.0
+    belief: GaussianMixture | None = None  #: the posterior as a mixture (for distribution-level metrics)
 
 
 def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixture:
@@ -118,7 +119,7 @@ class MixtureCloudFilter:
         except ValueError as exc:  # e.g. a non-finite Jacobian, a singular innovation covariance
             raise FilterFailure(f"{self.name} update failed: {exc}") from None
         self.cloud = post.sample(self.n_particles, rng)
-        return Estimate(post.mean(), post.cov(), extras, time.perf_counter() - t0)
+        return Estimate(post.mean(), post.cov(), extras, time.perf_counter() - t0, belief=post)
 
 
 class RegularizedParticleFilter:
@@ -126,9 +127,12 @@ class RegularizedParticleFilter:
 
     name = "pf"
 
-    def __init__(self, meas, dt, rk4_step, n_particles, noise: GaussianMixture | None = None):
+    def __init__(self, meas, dt, rk4_step, n_particles, noise: GaussianMixture | None = None,
+                 belief_components: int = 0):
         self.meas, self.dt, self.rk4_step, self.n = meas, dt, rk4_step, n_particles
         self.particles = None
+        self.belief_components = belief_components  #: > 0: also fit a mixture to the resampled cloud
+        self._belief_rng = np.random.default_rng(0)  # its own stream: the metric must not change the filter
         # the likelihood: the noise mixture when given (exact), else N(0, R) (R positive definite)
         self.noise = noise if noise is not None else GaussianMixture([1.0], np.zeros((1, meas.dim_meas)), meas.R[None])
 
@@ -154,7 +158,11 @@ class RegularizedParticleFilter:
         h = (4.0 / (self.n * (nx + 2))) ** (1.0 / (nx + 4))  # Silverman's rule for a Gaussian kernel
         jitter = rng.standard_normal((self.n, nx)) @ np.linalg.cholesky(cov + 1e-12 * np.eye(nx)).T
         self.particles = x[idx] + h * jitter
-        return Estimate(mean, cov, {"ess": float(ess)}, time.perf_counter() - t0)
+        seconds = time.perf_counter() - t0
+        belief = None
+        if self.belief_components:  # not timed: only for the distribution-level metric
+            belief = fit_mixture(x[idx], self.belief_components, int(self._belief_rng.integers(2**31 - 1)))
+        return Estimate(mean, cov, {"ess": float(ess)}, seconds, belief=belief)
 
 
 class UnscentedKalmanFilter:
@@ -179,11 +187,13 @@ class UnscentedKalmanFilter:
             self.belief = kalman_update(pred, self.meas, y, linearization="unscented")
         except ValueError as exc:
             raise FilterFailure(f"UKF update failed: {exc}") from None
-        return Estimate(self.belief.mean, self.belief.cov, {}, time.perf_counter() - t0)
+        b = self.belief
+        return Estimate(b.mean, b.cov, {}, time.perf_counter() - t0,
+                        belief=GaussianMixture._trusted(np.ones(1), b.mean[None], b.cov[None]))
 
 
 def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho, pf_particles,
-                linearization="unscented", noise=None, noiseless=None):
+                linearization="unscented", noise=None, noiseless=None, belief_components=0):
     """Build the filter called ``name`` (one of :data:`FILTER_NAMES`).
 
     ``noise`` is the measurement noise as a mixture (used by ``pf`` and
@@ -193,7 +203,7 @@ def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho
         return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization,
                                   noise, noiseless)
     if name == "pf":
-        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise)
+        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise, belief_components)
     if name == "ukf":
         return UnscentedKalmanFilter(meas, dt, rk4_step)
     raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTER_NAMES)}")

@@ -23,7 +23,7 @@ from .duffing import propagate
 
 METRIC_COLUMNS = (
     "trial", "filter", "step", "status", "err_x1", "err_x2", "sq_err", "nees", "trace_P", "w2sq_to_truth",
-    "std_x1", "std_x2", "ngsf_status", "ngsf_objective", "seconds",
+    "std_x1", "std_x2", "ngsf_status", "ngsf_objective", "w2_to_reference", "seconds",
 )
 
 
@@ -80,25 +80,36 @@ def summarize(records: list[dict], config: DuffingConfig) -> dict:
         }
         if statuses:
             f["ngsf_status_counts"] = dict(statuses)
+        ref = [r["w2_to_reference"] for r in ok if isinstance(r.get("w2_to_reference"), float)]
+        if ref:
+            f["mean_w2_to_reference"] = float(np.mean(ref))
         summary["filters"][name] = f
     return summary
 
 
 def format_summary(summary: dict) -> str:
     head = ["filter", "RMSE x1", "RMSE x2", "RMSE", "ANEES", "in band", "mean tr P", "mean W2^2", "ms/step", "failed"]
+    with_ref = any("mean_w2_to_reference" in f for f in summary["filters"].values())
+    if with_ref:
+        head.insert(-1, "W2 to ref")
     lines = [head]
     for name, f in summary["filters"].items():
         def v(key, fmt="{:.4f}"):
             return "-" if f[key] is None else fmt.format(f[key])
 
-        lines.append([name, v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", "{:.2f}"),
-                      v("anees_steps_in_band", "{:.0%}"), v("mean_trace_P"), v("mean_w2sq_to_truth"),
-                      v("ms_per_step", "{:.1f}"), str(f["failed_trials"])])
+        row = [name, v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", "{:.2f}"),
+               v("anees_steps_in_band", "{:.0%}"), v("mean_trace_P"), v("mean_w2sq_to_truth"),
+               v("ms_per_step", "{:.1f}"), str(f["failed_trials"])]
+        if with_ref:
+            row.insert(-1, f"{f['mean_w2_to_reference']:.4f}" if "mean_w2_to_reference" in f else "-")
+        lines.append(row)
     widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
     txt = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines]
     lo, hi = summary["anees_band_95"]
     txt.append(f"({summary['trials']} trial(s), seed {summary['seed']}, {summary['steps']} steps; "
-               f"ANEES 95% band for consistent filters [{lo:.2f}, {hi:.2f}]; 'in band' = share of steps inside it)")
+               f"ANEES 95% band for consistent filters [{lo:.2f}, {hi:.2f}]; 'in band' = share of steps inside it; "
+               "mean W2^2 = E|X - x_true|^2 under the posterior"
+               + ("; W2 to ref = mixture-W2 to the reference particle filter's fitted posterior)" if with_ref else ")"))
     return "\n".join(txt)
 
 
