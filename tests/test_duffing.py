@@ -274,3 +274,20 @@ def test_reference_particle_filter_metric():
         assert plain["filters"][name]["means"] == rec["filters"][name]["means"]
     with pytest.raises(ValueError, match="reference_particles"):
         DuffingConfig(reference_particles=5)
+
+
+def test_unexpected_filter_errors_are_recorded_and_solver_errors_pickle(monkeypatch):
+    import pickle
+
+    from wasserstein_est.linear_map_program import SolverFailedError
+
+    err = pickle.loads(pickle.dumps(SolverFailedError("transport LP: status 'x'", "x")))
+    assert str(err) == "transport LP: status 'x'" and err.status == "x"
+
+    def boom(self, y, rng):
+        raise SolverFailedError("transport LP: status 'optimal_inaccurate'", "optimal_inaccurate")
+
+    monkeypatch.setattr(duffing_filters.UnscentedKalmanFilter, "step", boom)
+    rec = run_trial(DuffingConfig(**SMALL, filters=("ukf", "pf")), 0)
+    assert rec["filters"]["ukf"]["failure"] == "SolverFailedError: transport LP: status 'optimal_inaccurate'"
+    assert len(rec["filters"]["pf"]["means"]) == 3

@@ -127,3 +127,16 @@ def test_mixture_noise_and_reduction_validation():
         reduce_mixture(we.GaussianMixture([0.5, 0.5], np.zeros((2, 2)), np.stack([np.eye(2)] * 2)), 1, prune_below=0.9)
     with pytest.raises(ValueError, match="a and b must have the same dimension"):
         w2_mixture(prior, NOISE_1D)
+
+
+def test_reduction_keeps_its_result_when_the_cost_lp_fails(monkeypatch):
+    from wasserstein_est import reduction
+    from wasserstein_est.linear_map_program import SolverFailedError
+
+    def failing(a, b):
+        raise SolverFailedError("transport LP: status 'optimal_inaccurate'", "optimal_inaccurate")
+
+    monkeypatch.setattr(reduction, "w2_mixture", failing)
+    mix = we.GaussianMixture(*random_mixture_arrays(np.random.default_rng(7), 6, 2))
+    red = reduce_mixture(mix, 3)
+    assert red.mixture.n_components == 3 and red.w2_cost is None and red.cost_status == "optimal_inaccurate"

@@ -35,6 +35,7 @@ import numpy as np
 from .distributions import Gaussian, GaussianMixture
 from .duffing import DEFAULT_RK4_STEP, propagate
 from .duffing_filters import FILTER_NAMES, FilterFailure, RegularizedParticleFilter, make_filter
+from .linear_map_program import SolverFailedError
 from .mixture_w2 import w2_mixture
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
@@ -237,9 +238,14 @@ def run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
             except FilterFailure as exc:
                 tr.failure, tr.failed_at = str(exc), k
                 break
-            if reference is not None:
-                est.extras["w2_to_reference"] = (w2_mixture(est.belief, reference[k])
-                                                 if reference[k] is not None else None)
+            except Exception as exc:  # anything else: recorded for this trial, the campaign goes on
+                tr.failure, tr.failed_at = f"{type(exc).__name__}: {exc}", k
+                break
+            if reference is not None and reference[k] is not None:
+                try:
+                    est.extras["w2_to_reference"] = w2_mixture(est.belief, reference[k])
+                except SolverFailedError as exc:
+                    est.extras["w2_to_reference_status"] = exc.status
             tr.means.append(est.mean.tolist())
             tr.covs.append(est.cov.tolist())
             tr.seconds.append(est.seconds)

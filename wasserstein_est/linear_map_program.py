@@ -56,8 +56,11 @@ class SolverFailedError(RuntimeError):
     """A convex solver did not return an optimal solution; ``.status`` holds its status."""
 
     def __init__(self, message: str, status: str):
-        super().__init__(message)
+        super().__init__(message, status)  # both in args, so the error pickles across processes
         self.status = status
+
+    def __str__(self) -> str:
+        return self.args[0]
 
 
 class LinearMapW2Program:

@@ -18,6 +18,7 @@ per shape and solved by Clarabel.
 
 from __future__ import annotations
 
+import warnings
 from functools import lru_cache
 
 import cvxpy as cp
@@ -67,7 +68,8 @@ def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, solver: str = "CLARABE
     ValueError
         If the arguments are not mixtures of the same dimension.
     SolverFailedError
-        If the LP solver does not return an optimal solution.
+        If the LP solver does not return an optimal solution (for Clarabel:
+        neither at tolerances 1e-11 nor at its defaults).
     """
     for name, g in (("a", a), ("b", b)):
         if not isinstance(g, GaussianMixture):
@@ -81,13 +83,21 @@ def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, solver: str = "CLARABE
     else:
         lp = _lp(a.n_components, b.n_components)
         lp.D.value, lp.wa.value, lp.wb.value = D, a.weights, b.weights
-        try:
-            # tight tolerances: the distance is the square root of the LP optimum, so an optimality
-            # gap of 1e-8 (Clarabel's default) would show as ~1e-4 in MW2 between identical mixtures
-            lp.problem.solve(solver=solver, **(CLARABEL_TIGHT if solver == "CLARABEL" else {}))
-        except cp.error.SolverError as exc:
-            raise SolverFailedError(f"transport LP: solver {solver} failed: {exc}", "solver_error") from None
-        if lp.problem.status != cp.OPTIMAL:
+        # Tight tolerances first: the distance is the square root of the LP optimum, so an
+        # optimality gap of 1e-8 (Clarabel's default) shows as ~1e-4 in MW2 between identical
+        # mixtures.  When Clarabel cannot reach them ("optimal_inaccurate", seen on some
+        # reduction steps of the Duffing campaign), it is re-solved at its defaults.
+        attempts = [CLARABEL_TIGHT, {}] if solver == "CLARABEL" else [{}]
+        for opts in attempts:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": status checked below
+                try:
+                    lp.problem.solve(solver=solver, **opts)
+                except cp.error.SolverError as exc:
+                    raise SolverFailedError(f"transport LP: solver {solver} failed: {exc}", "solver_error") from None
+            if lp.problem.status == cp.OPTIMAL:
+                break
+        else:
             raise SolverFailedError(f"transport LP: status {lp.problem.status!r}", str(lp.problem.status))
         plan = np.clip(lp.plan.value, 0.0, None)
         cost = float(np.sum(plan * D))

@@ -29,6 +29,7 @@ import numpy as np
 
 from .distributions import GaussianMixture
 from .linalg import symmetric_part
+from .linear_map_program import SolverFailedError
 from .mixture_w2 import w2_mixture
 
 
@@ -38,6 +39,7 @@ class ReductionResult:
     w2_cost: float | None  #: MW2(original, reduced); None when not computed
     n_pruned: int  #: components dropped for weight below the threshold
     n_merged: int  #: merges performed
+    cost_status: str = "optimal"  #: status of the MW2 cost's LP ("not computed" or the solver's failure status)
 
 
 def _merge(w, mu, P, i, j):
@@ -92,8 +94,14 @@ def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below
         n_merged += 1
     weights = np.array(w)
     reduced = GaussianMixture._trusted(weights / weights.sum(), np.array(mu), np.array(P))
+    status = "optimal"
     if n_merged == 0 and np.all(keep):
         cost = 0.0  # nothing changed
+    elif not cost_metric:
+        cost, status = None, "not computed"
     else:
-        cost = w2_mixture(mixture, reduced) if cost_metric else None
-    return ReductionResult(reduced, cost, int(np.sum(~keep)), n_merged)
+        try:
+            cost = w2_mixture(mixture, reduced)
+        except SolverFailedError as exc:  # the reduction stands; only its cost is unknown
+            cost, status = None, exc.status
+    return ReductionResult(reduced, cost, int(np.sum(~keep)), n_merged, status)
