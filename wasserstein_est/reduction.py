@@ -42,12 +42,20 @@ class ReductionResult:
     cost_status: str = "optimal"  #: status of the MW2 cost's LP ("not computed" or the solver's failure status)
 
 
-def _merge(w, mu, P, i, j):
-    wij = w[i] + w[j]
-    m = (w[i] * mu[i] + w[j] * mu[j]) / wij
+def _pair_merges(w, mu, P):
+    """Moment-preserving merges and Runnalls costs of all pairs i < j at once."""
+    i, j = np.triu_indices(w.shape[0], 1)
+    wi, wj = w[i], w[j]
+    wij = wi + wj
+    m = (wi[:, None] * mu[i] + wj[:, None] * mu[j]) / wij[:, None]
     d = mu[i] - mu[j]
-    C = (w[i] * P[i] + w[j] * P[j]) / wij + (w[i] * w[j] / wij**2) * np.outer(d, d)
-    return wij, m, symmetric_part(C)
+    C = (wi[:, None, None] * P[i] + wj[:, None, None] * P[j]) / wij[:, None, None] + (
+        (wi * wj / wij**2)[:, None, None] * d[:, :, None] * d[:, None, :]
+    )
+    C = symmetric_part(C)
+    logdet = np.linalg.slogdet(P)[1]
+    cost = 0.5 * (wij * np.linalg.slogdet(C)[1] - wi * logdet[i] - wj * logdet[j])
+    return i, j, wij, m, C, cost
 
 
 def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below: float = 0.0,
@@ -71,29 +79,18 @@ def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below
     if not np.any(keep):
         raise ValueError(f"prune_below={prune_below} removes every component (largest weight {mixture.weights.max():.3g})")
     w = mixture.weights[keep] / mixture.weights[keep].sum()
-    mu, P = list(mixture.means[keep]), list(mixture.covs[keep])
-    w = list(w)
-    sign, logdet = np.linalg.slogdet(np.array(P))
-    if np.any(sign <= 0):
+    mu, P = mixture.means[keep].copy(), mixture.covs[keep].copy()
+    if np.any(np.linalg.slogdet(P)[0] <= 0):
         raise ValueError("reduce_mixture needs positive-definite covariances; a component covariance is singular")
-    logdet = list(logdet)
     n_merged = 0
-    while len(w) > max_components:
-        best, pair, merged = np.inf, None, None
-        for i in range(len(w)):
-            for j in range(i + 1, len(w)):
-                wij, m, C = _merge(w, mu, P, i, j)
-                cost = 0.5 * (wij * np.linalg.slogdet(C)[1] - w[i] * logdet[i] - w[j] * logdet[j])
-                if cost < best:
-                    best, pair, merged = cost, (i, j), (wij, m, C)
-        i, j = pair
-        for lst in (w, mu, P, logdet):
-            del lst[j]
-        w[i], mu[i], P[i] = merged
-        logdet[i] = np.linalg.slogdet(merged[2])[1]
+    while w.shape[0] > max_components:
+        i, j, wij, m, C, cost = _pair_merges(w, mu, P)
+        k = int(np.argmin(cost))
+        a, b = i[k], j[k]
+        w[a], mu[a], P[a] = wij[k], m[k], C[k]
+        w, mu, P = np.delete(w, b), np.delete(mu, b, axis=0), np.delete(P, b, axis=0)
         n_merged += 1
-    weights = np.array(w)
-    reduced = GaussianMixture._trusted(weights / weights.sum(), np.array(mu), np.array(P))
+    reduced = GaussianMixture._trusted(w / w.sum(), mu, P)
     status = "optimal"
     if n_merged == 0 and np.all(keep):
         cost = 0.0  # nothing changed
