@@ -40,8 +40,8 @@ class GSFStep:
     log_weights: np.ndarray  #: log lambda_i^+, (M,); -inf where lambda_i^- = 0
     log_likelihood: float  #: log p(y) = log sum_i lambda_i^- N(y; C x_i, S_i)
     batch: LinearUpdateBatch  #: innovations, innovation covariances, component log-likelihoods
-    C: np.ndarray  #: per-component measurement matrices C_i (M, m, n) (all C for a linear sensor)
-    R: np.ndarray  #: per-component noise covariances R_i (M, m, m) (R + Omega_i when linearized)
+    C: np.ndarray  #: C_i (M, m, n) when linearized; the shared C (m, n) for a linear sensor
+    R: np.ndarray  #: R_i = R + Omega_i (M, m, m) when linearized; the shared R (m, m) for a linear sensor
 
 
 def _check_mixture_pair(prior: GaussianMixture, meas) -> None:
@@ -81,8 +81,8 @@ def gsf_step(
     b = linear_update_batch(
         prior_mixture.means,
         prior_mixture.covs,
-        meas.C if offsets is None else C,
-        meas.R if offsets is None else R,
+        C,
+        R,
         yv,
         covariance_form=covariance_form,
         offsets=offsets,

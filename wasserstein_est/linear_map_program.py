@@ -37,7 +37,7 @@ from .gsf import _check_mixture_pair
 from .kalman import kalman_gains
 from .linalg import psd_factor
 from .measurement import LinearMeasurement
-from .nonlinear import component_models
+from .nonlinear import component_models, per_component
 from .objectives import error_map, joint_second_moment
 
 DEFAULT_SOLVER = "CLARABEL"
@@ -284,7 +284,7 @@ def solve_gsf_bound(
     """
     _check_mixture_pair(prior_mixture, meas)
     M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
-    C, R, _ = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
+    C, R = per_component(M, *component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)[:2])
     models = [LinearMeasurement(C[i], R[i]) for i in range(M)]
     S = np.stack([joint_second_moment(prior_mixture.component(i), models[i]) for i in range(M)])
     prog = get_program(M, n, m, rebuild=rebuild)

@@ -23,7 +23,7 @@ import numpy as np
 from .distributions import GaussianMixture
 from .gsf import _check_mixture_pair, bayes_log_weights
 from .kalman import linear_update_batch
-from .nonlinear import component_models
+from .nonlinear import component_models, per_component
 from .reduction import reduce_mixture
 
 
@@ -77,6 +77,7 @@ def mixture_noise_update(
     yv = meas.check_y(y)
     M, K = prior_mixture.n_components, noise.n_components
     C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
+    C, R = per_component(M, C, R)
     offsets = np.zeros((M, meas.dim_meas)) if offsets is None else offsets
     # component (i, k) at index i * K + k
     rep = lambda a: np.repeat(a, K, axis=0)  # noqa: E731

@@ -48,7 +48,7 @@ from .distributions import GaussianMixture
 from .gsf import _check_mixture_pair, gsf_step
 from .kalman import joseph_covariance, kalman_gains
 from .measurement import LinearMeasurement
-from .nonlinear import component_models
+from .nonlinear import component_models, per_component
 from .objectives import costs_per_component
 
 METHODS = ("ipopt", "sqpmethod", "slsqp")
@@ -301,7 +301,7 @@ def ngsf_update(
     lam0 = gsf.posterior.weights
     K = gsf.gains
     logw_ref = np.maximum(gsf.log_weights, np.log(_KL_FLOOR))
-    p = sym.pack_p(prior_mixture.covs, gsf.C, gsf.R, logw_ref, float(trust_region or 0.0))
+    p = sym.pack_p(prior_mixture.covs, *per_component(M, gsf.C, gsf.R), logw_ref, float(trust_region or 0.0))
     x0 = sym.pack_x(K, lam0)
     lbx = np.concatenate([np.full(M * n * m, -np.inf), np.zeros(M)])
     ubx = np.concatenate([np.full(M * n * m, np.inf), np.ones(M)])

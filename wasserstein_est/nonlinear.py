@@ -223,15 +223,20 @@ def linearize(meas: NonlinearMeasurement, means: np.ndarray, covs: np.ndarray,
 
 
 def component_models(means: np.ndarray, covs: np.ndarray, meas, linearization: Linearization = "unscented"):
-    """Per-component (C_i, R_i, b_i) of the sensor: shared for a linear one, linearized otherwise.
+    """Per-component (C_i, R_i, b_i) of the sensor: linearized for a nonlinear one.
 
-    Returns C (M, m, n), R (M, m, m) and offsets (M, m) or None (linear sensor).
+    Returns C (M, m, n), R (M, m, m) and offsets (M, m) for a nonlinear sensor;
+    for a linear one the shared C (m, n), R (m, m) and None, which broadcast
+    against the component stacks (call :func:`per_component` for full stacks).
     """
-    M = means.shape[0]
     if isinstance(meas, NonlinearMeasurement):
         mod = linearize(meas, means, covs, linearization)
         return mod.C, mod.R, mod.offsets
     if not isinstance(meas, LinearMeasurement):
         raise ValueError(f"meas must be a LinearMeasurement or NonlinearMeasurement; got {type(meas).__name__}")
-    m, n = meas.C.shape
-    return np.broadcast_to(meas.C, (M, m, n)), np.broadcast_to(meas.R, (M, m, m)), None
+    return meas.C, meas.R, None
+
+
+def per_component(M: int, C: np.ndarray, R: np.ndarray):
+    """C and R as full stacks (M, m, n), (M, m, m) (read-only views when shared)."""
+    return np.broadcast_to(C, (M, *C.shape[-2:])), np.broadcast_to(R, (M, *R.shape[-2:]))
