@@ -1,12 +1,10 @@
 """The Duffing experiment: dynamics, the UKF's transform, configuration, seeding, campaigns, failures."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -4,7 +4,7 @@ import numpy as np
 import ot
 import pytest
 from scipy.special import logsumexp
-from scipy.stats import multivariate_normal, norm
+from scipy.stats import norm
 
 import wasserstein_est as we
 from wasserstein_est.mixture_noise import mixture_noise_update

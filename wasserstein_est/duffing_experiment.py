@@ -128,7 +128,6 @@ class DuffingConfig:
 
         A LinearMeasurement for full/position, a NonlinearMeasurement for range/cubic.
         """
-        m = 2 if self.measure == "full" else 1
         R = self.noise_covariance() if R is None else R
         if self.measure in ("range", "cubic"):
             return NonlinearMeasurement(_range if self.measure == "range" else _cubic, R, 2)

@@ -47,7 +47,6 @@ from scipy.optimize import minimize
 from .distributions import GaussianMixture
 from .gsf import _check_mixture_pair, gsf_step
 from .kalman import joseph_covariance, kalman_gains
-from .measurement import LinearMeasurement
 from .nonlinear import component_models, per_component
 from .objectives import costs_per_component
 
