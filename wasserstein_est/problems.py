@@ -208,6 +208,10 @@ def load_suite(directory=None, names=None) -> list[Problem]:
     """
     d = Path(directory) if directory is not None else default_problem_dir()
     if not d.is_dir():
+        if directory is None:
+            raise ProblemFileError(
+                "no problems/ folder in the current directory: run from the repository root or pass --problems DIR"
+            )
         raise ProblemFileError(f"{d}: not a directory of problem files")
     problems = [load_problem(f) for f in sorted(d.glob("*.json"))]
     if names:
