@@ -86,3 +86,11 @@ def test_unreadable_and_invalid_json(tmp_path):
         load_suite(names=["nope"])
     with pytest.raises(ProblemFileError, match="not a directory"):
         load_suite(tmp_path / "nowhere")
+
+
+def test_missing_default_suite_says_where_to_run(monkeypatch, tmp_path):
+    from wasserstein_est import problems
+
+    monkeypatch.setattr(problems, "default_problem_dir", lambda: tmp_path / "nope")
+    with pytest.raises(ProblemFileError, match="run from the repository root or pass --problems DIR"):
+        problems.load_suite()
