@@ -93,6 +93,19 @@ def test_failure_falls_back_to_gsf_with_status_and_warning():
     assert np.all(np.isfinite(r.posterior.weights))
 
 
+def test_a_crashing_solver_falls_back(monkeypatch):
+    problem = next(p for p in SUITE if p.name == "kalman_2d_full")
+    solver = get_ngsf_solver(1, 2, 2, "slsqp")
+
+    def crash(*a, **k):
+        raise ValueError("internal failure")
+
+    monkeypatch.setattr(solver, "solve", crash)
+    with pytest.warns(NGSFFallbackWarning, match="internal failure"):
+        r = ngsf_update(problem.prior, problem.meas, problem.y, method="slsqp")
+    assert r.fallback and r.status == "error: ValueError: internal failure"
+
+
 def test_solver_is_built_once_and_reused(monkeypatch):
     rng = np.random.default_rng(9)
     mix = we.GaussianMixture(*random_mixture_arrays(rng, 7, 2))
@@ -112,6 +125,8 @@ def test_ngsf_input_validation():
     meas = we.LinearMeasurement(np.eye(2), np.eye(2))
     with pytest.raises(ValueError, match="trust_region must be None or a finite rho >= 0"):
         ngsf_update(mix, meas, [0.0, 0.0], trust_region=-1.0)
+    with pytest.raises(ValueError, match="trust_region must be None or a finite rho >= 0"):
+        ngsf_update(mix, meas, [0.0, 0.0], trust_region="big")
     with pytest.raises(ValueError, match="method must be one of"):
         ngsf_update(mix, meas, [0.0, 0.0], method="newton")
     with pytest.raises(ValueError, match="solver was built for"):

@@ -156,6 +156,7 @@ class RegularizedParticleFilter:
         idx = np.minimum(np.searchsorted(np.cumsum(w), u), self.n - 1)
         nx = x.shape[1]
         h = (4.0 / (self.n * (nx + 2))) ** (1.0 / (nx + 4))  # Silverman's rule for a Gaussian kernel
+        # kernel shape: the weighted covariance (plus 1e-12 I so that a collapsed cloud still factors)
         jitter = rng.standard_normal((self.n, nx)) @ np.linalg.cholesky(cov + 1e-12 * np.eye(nx)).T
         self.particles = x[idx] + h * jitter
         seconds = time.perf_counter() - t0

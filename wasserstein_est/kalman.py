@@ -73,7 +73,7 @@ def linear_update_batch(
     indexed: bool = True,
     offsets: np.ndarray | None = None,
 ) -> LinearUpdateBatch:
-    """Kalman update of every component at once (validated arrays in, no checks here).
+    r"""Kalman update of every component at once (validated arrays in, no checks here).
 
     ``C`` (m, n) and ``R`` (m, m) may instead be per component, (M, m, n) and
     (M, m, m), as a linearized nonlinear sensor gives them; ``offsets`` (M, m)

@@ -138,7 +138,7 @@ class _SymbolicNGSF:
 
 
 class NGSFSolver:
-    """A prebuilt nGSF solver for one shape ``(M, n, m)`` and one method.
+    r"""A prebuilt nGSF solver for one shape ``(M, n, m)`` and one method.
 
     Parameters
     ----------
@@ -149,7 +149,7 @@ class NGSFSolver:
         solver, limited-memory Hessian), or scipy's SLSQP with CasADi
         gradients.
     trust_region : bool
-        Include the constraint :math:`KL(\\lambda \\| \\lambda^{GSF}) \\le \\rho`.
+        Include the constraint :math:`KL(\lambda \| \lambda^{GSF}) \le \rho`.
     max_iter : int
         Iteration limit.
     tol : float
@@ -285,7 +285,10 @@ def ngsf_update(
     docstring for where the optimum of (costmod) lies.
     """
     gsf = gsf_step(prior_mixture, meas, y, linearization=linearization)
-    if trust_region is not None and (not np.isfinite(trust_region) or trust_region < 0):
+    if trust_region is not None and (
+        isinstance(trust_region, bool) or not isinstance(trust_region, (int, float, np.floating))
+        or not np.isfinite(trust_region) or trust_region < 0
+    ):
         raise ValueError(f"trust_region must be None or a finite rho >= 0; got {trust_region!r}")
     M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
     use_kl = trust_region is not None and trust_region > 0
@@ -311,8 +314,8 @@ def ngsf_update(
     t0 = time.perf_counter()
     try:
         x, status, iters, success = solver.solve(x0, p, lbx, ubx)
-    except RuntimeError as exc:  # CasADi raises RuntimeError on internal errors
-        x, status, iters, success = x0, f"error: {exc}", 0, False
+    except Exception as exc:  # CasADi raises RuntimeError, scipy ValueError: recorded, never raised mid-run
+        x, status, iters, success = x0, f"error: {type(exc).__name__}: {exc}", 0, False
     elapsed = time.perf_counter() - t0
     gains, lam = sym.unpack_x(x)
     finite = bool(np.all(np.isfinite(gains)) and np.all(np.isfinite(lam)))
