@@ -52,15 +52,19 @@ def _check_mixture_pair(prior: GaussianMixture, meas) -> None:
     meas.check_state_dim(prior.dim, "prior_mixture")
 
 
-def bayes_log_weights(prior_weights: np.ndarray, log_likelihoods: np.ndarray) -> tuple[np.ndarray, float]:
+def bayes_log_weights(prior_weights: np.ndarray, log_likelihoods: np.ndarray):
     r"""Normalized log posterior weights :math:`\log\lambda_i^- + \ell_i - \log\sum_j e^{\log\lambda_j^- + \ell_j}`.
 
-    Returns the log weights and the log evidence.
+    ``log_likelihoods`` is (M,) or a batch (T, M) over measurements.  Returns
+    the log weights, of the same shape, and the log evidence: a float for
+    (M,) input, an array (T,) for a batch.
     """
     log_prior = np.log(prior_weights, out=np.full(prior_weights.shape, -np.inf), where=prior_weights > 0)
     unnorm = log_prior + log_likelihoods
-    lse = float(np.logaddexp.reduce(unnorm))  # the numerically stable log-sum-exp ufunc reduction
-    return unnorm - lse, lse
+    # the numerically stable log-sum-exp ufunc reduction
+    lse = np.logaddexp.reduce(unnorm, axis=-1, keepdims=True)
+    evidence = float(lse[0]) if unnorm.ndim == 1 else lse[..., 0]
+    return unnorm - lse, evidence
 
 
 def gsf_step(
@@ -140,10 +144,8 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
     Yv = check_array(Y, "Y", shape=(None, meas.dim_meas))
     C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization)
     _, covs, means, loglik = measurement_batch(prior_mixture.means, prior_mixture.covs, C, R, Yv, offsets=offsets)
-    log_prior = np.log(prior_mixture.weights, out=np.full(prior_mixture.n_components, -np.inf),
-                        where=prior_mixture.weights > 0)
-    unnorm = log_prior[None] + loglik
-    w = np.exp(unnorm - np.logaddexp.reduce(unnorm, axis=1, keepdims=True))
+    logw, _ = bayes_log_weights(prior_mixture.weights, loglik)
+    w = np.exp(logw)
     w /= w.sum(axis=1, keepdims=True)
     covs = covs.copy()
     return [GaussianMixture._trusted(w[t], means[t], covs) for t in range(Yv.shape[0])]

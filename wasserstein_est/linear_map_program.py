@@ -38,7 +38,7 @@ from .kalman import kalman_gains
 from .linalg import psd_factor
 from .measurement import LinearMeasurement
 from .nonlinear import component_models, per_component
-from .objectives import error_map, joint_second_moment
+from .objectives import joint_second_moment, linear_map_cost
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -181,11 +181,6 @@ def normal_equations_gains(S: np.ndarray, C: np.ndarray):
     return theta[:, :n], theta[:, n:]
 
 
-def _objective(G, H, C, S) -> float:
-    A = error_map(G, H, C)
-    return float(np.trace(A @ S @ A.T))
-
-
 def _result(out: dict, G, H, G_ref, H_ref, ref_obj: float, solver: str, extras: dict) -> LinearMapResult:
     return LinearMapResult(
         G=G,
@@ -254,7 +249,7 @@ def solve_kalman_w2(
     else:
         G_ref, H_ref = normal_equations_gains(S, meas.C)
         ref_name = "normal equations"
-    ref_obj = _objective(G_ref, H_ref, meas.C, S)
+    ref_obj = linear_map_cost(G_ref, H_ref, meas.C, S)
     extras = {"reference": ref_name, "G_reference": G_ref, "H_reference": H_ref}
     return _result(out, out["G"][0], out["H"][0], G_ref, H_ref, ref_obj, solver, extras)
 
@@ -291,5 +286,5 @@ def solve_gsf_bound(
     prog.set_data(psd_factor(S), C)
     out = prog.solve(solver, **solver_options)
     G_ref, H_ref = kalman_maps_closed_form(prior_mixture.covs, C, R)
-    ref_obj = float(sum(_objective(G_ref[i], H_ref[i], C[i], S[i]) for i in range(M)))
+    ref_obj = float(sum(linear_map_cost(G_ref[i], H_ref[i], C[i], S[i]) for i in range(M)))
     return _result(out, out["G"], out["H"], G_ref, H_ref, ref_obj, solver, {"reference": "closed form, eqs. (Hi), (Gi)"})

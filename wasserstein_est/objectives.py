@@ -93,7 +93,12 @@ def w2_squared_linear_map(G, H, meas: LinearMeasurement, S: np.ndarray) -> float
     n, m = meas.dim_state, meas.dim_meas
     Gm = check_array(G, "G", shape=(n, n))
     Hm = check_array(H, "H", shape=(n, m))
-    A = error_map(Gm, Hm, meas.C)
+    return linear_map_cost(Gm, Hm, meas.C, S)
+
+
+def linear_map_cost(G: np.ndarray, H: np.ndarray, C: np.ndarray, S: np.ndarray) -> float:
+    r""":math:`\mathrm{tr}(A S A^T)` on validated arrays (the body of :func:`w2_squared_linear_map`)."""
+    A = error_map(G, H, C)
     return float(np.trace(A @ S @ A.T))
 
 
