@@ -60,21 +60,32 @@ def _row(problem, method, status, objective=None, reference=None, gain_error=Non
     }
 
 
+def _second_moment(problem: Problem) -> np.ndarray:
+    return joint_second_moment(problem.prior_gaussian(), problem.meas, estimate_cov=problem.estimate_cov,
+                               cross_moment=problem.cross_moment)
+
+
+def _objective_of(problem: Problem, H: np.ndarray, G: np.ndarray | None = None, S=None) -> float:
+    """The convex problem's objective at gains H (M, n, m): W2^2 of the map (M = 1) or the bound (M > 1).
+
+    For M = 1, ``G`` defaults to I - H C and ``S`` to the problem's second moment.
+    """
+    meas, prior = problem.meas, problem.prior
+    if problem.is_single_gaussian:
+        G = np.eye(prior.dim) - H[0] @ meas.C if G is None else G
+        return w2_squared_linear_map(G, H[0], meas, _second_moment(problem) if S is None else S)
+    return float(np.sum(component_costs(H, prior.covs, meas)))
+
+
 def _reference_objective(problem: Problem) -> tuple[float, np.ndarray]:
     """Reference optimum of the convex problem and its gains H (M, n, m)."""
     meas, prior = problem.meas, problem.prior
-    if problem.is_single_gaussian:
-        g = problem.prior_gaussian()
-        S = joint_second_moment(g, meas, estimate_cov=problem.estimate_cov, cross_moment=problem.cross_moment)
-        if problem.closed_form_applies:
-            H = kalman_gains(prior.covs, meas.C, meas.R)
-            G = np.eye(prior.dim) - H[0] @ meas.C
-        else:
-            G, H0 = normal_equations_gains(S, meas.C)
-            H = H0[None]
-        return w2_squared_linear_map(G, H[0], meas, S), H
+    if problem.is_single_gaussian and not problem.closed_form_applies:
+        S = _second_moment(problem)
+        G, H0 = normal_equations_gains(S, meas.C)
+        return _objective_of(problem, H0[None], G, S), H0[None]
     H = kalman_gains(prior.covs, meas.C, meas.R)
-    return float(np.sum(component_costs(H, prior.covs, meas))), H
+    return _objective_of(problem, H), H
 
 
 def run_closed_form(problem: Problem) -> dict:
@@ -83,14 +94,9 @@ def run_closed_form(problem: Problem) -> dict:
     t0 = time.perf_counter()
     H = kalman_gains(prior.covs, meas.C, meas.R)
     elapsed = time.perf_counter() - t0
-    if problem.is_single_gaussian:
-        S = joint_second_moment(problem.prior_gaussian(), meas, estimate_cov=problem.estimate_cov,
-                                cross_moment=problem.cross_moment)
-        obj = w2_squared_linear_map(np.eye(prior.dim) - H[0] @ meas.C, H[0], meas, S)
-    else:
-        obj = float(np.sum(component_costs(H, prior.covs, meas)))
     status = "closed_form" if problem.closed_form_applies else "closed_form_not_optimal_here"
-    return _row(problem, "closed_form", status, obj, ref, float(np.max(np.abs(H - H_ref))), 0.0, elapsed)
+    return _row(problem, "closed_form", status, _objective_of(problem, H), ref, float(np.max(np.abs(H - H_ref))),
+                0.0, elapsed)
 
 
 def run_cvxpy(problem: Problem, solver: str) -> dict:
