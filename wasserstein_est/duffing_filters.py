@@ -89,7 +89,6 @@ class MixtureCloudFilter:
         self.n_particles, self.n_components, self.rho = n_particles, n_components, rho
         self.linearization, self.noise, self.noiseless = linearization, noise, noiseless
         self.cloud = None
-        self.last_prior: GaussianMixture | None = None
 
     def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
         self.cloud = prior.sample(self.n_particles, rng)
@@ -113,7 +112,6 @@ class MixtureCloudFilter:
         t0 = time.perf_counter()
         self.cloud = propagate(self.cloud, self.dt, step=self.rk4_step)
         prior = fit_mixture(self.cloud, self.n_components, int(rng.integers(2**31 - 1)))
-        self.last_prior = prior
         try:
             post, extras = self._update(prior, y)
         except ValueError as exc:  # e.g. a non-finite Jacobian, a singular innovation covariance

@@ -84,7 +84,6 @@ class LinearMapW2Program:
         self.problem = cp.Problem(cp.Minimize(cp.sum(terms)))
         if not self.problem.is_dpp():  # a programming error, not a user error
             raise AssertionError("LinearMapW2Program must be DPP")
-        self.n_solves = 0
 
     def set_data(self, factors: np.ndarray, C: np.ndarray) -> None:
         """Set the parameters from factors ``F_i`` (M, N, N) and C (m, n) or per component (M, m, n)."""
@@ -116,7 +115,6 @@ class LinearMapW2Program:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         stats = self.problem.solver_stats
         solve_time = float(stats.solve_time) if stats and stats.solve_time is not None else float("nan")
-        self.n_solves += 1
         return {
             "status": str(status),
             "objective": float(self.problem.value),
