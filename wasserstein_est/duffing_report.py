@@ -37,19 +37,19 @@ def all_rows(records: list[dict]) -> list[dict]:
     return [row for rec in records for row in step_metrics(rec)]
 
 
-def per_step_arrays(records: list[dict], config: DuffingConfig) -> dict:
-    """Arrays (trials, steps) of squared error and NEES per filter; NaN where a filter had failed."""
-    T, K = len(records), config.steps
-    out = {}
-    for name in config.filters:
-        sq = np.full((T, K), np.nan)
-        nees = np.full((T, K), np.nan)
-        for i, rec in enumerate(records):
-            for row in step_metrics({**rec, "filters": {name: rec["filters"][name]}}):
-                if row["status"] == "ok":
-                    sq[i, row["step"] - 1] = row["sq_err"]
-                    nees[i, row["step"] - 1] = row["nees"]
-        out[name] = {"sq_err": sq, "nees": nees}
+def per_step_arrays(records: list[dict], config: DuffingConfig, rows: list[dict] | None = None) -> dict:
+    """Arrays (trials, steps) of squared error and NEES per filter; NaN where a filter had failed.
+
+    ``rows`` are the records' metric rows (:func:`all_rows`), computed here when not given.
+    """
+    rows = all_rows(records) if rows is None else rows
+    position = {rec["trial"]: i for i, rec in enumerate(records)}
+    out = {name: {"sq_err": np.full((len(records), config.steps), np.nan),
+                  "nees": np.full((len(records), config.steps), np.nan)} for name in config.filters}
+    for row in rows:
+        if row["status"] == "ok":
+            a, i, k = out[row["filter"]], position[row["trial"]], row["step"] - 1
+            a["sq_err"][i, k], a["nees"][i, k] = row["sq_err"], row["nees"]
     return out
 
 
@@ -58,7 +58,7 @@ def summarize(records: list[dict], config: DuffingConfig) -> dict:
     rows = all_rows(records)
     T = len(records)
     lo, hi = nees_band(T)
-    arrays = per_step_arrays(records, config)
+    arrays = per_step_arrays(records, config, rows)
     summary = {"trials": T, "seed": config.seed, "steps": config.steps, "anees_band_95": [lo, hi], "filters": {}}
     for name in config.filters:
         ok = [r for r in rows if r["filter"] == name and r["status"] == "ok"]
