@@ -102,8 +102,8 @@ class NonlinearMeasurement(_Frozen):
         n = int(dim_state)
         Rm = check_covariance(np.atleast_2d(np.asarray(R, dtype=float)), "R")
         if isinstance(g, ca.Function):
-            traced = (ca.SX.sym("x", n), None)
-            traced = (traced[0], ca.vec(g(traced[0])))
+            x_sym = ca.SX.sym("x", n)
+            traced = (x_sym, ca.vec(g(x_sym)))
         elif callable(g):
             traced = _trace(g, n)
         else:
