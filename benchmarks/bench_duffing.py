@@ -1,6 +1,6 @@
 """Wall time of the Duffing campaign (all default filters) and where the time goes.
 
-Run:  python benchmarks/bench_duffing.py [--trials 100] [--workers 2] [--profile-steps 10]
+Run:  python benchmarks/bench_duffing.py [--trials 100] [--workers 2] [--profile-steps 10] [--em-init belief]
 Prints Markdown tables: the campaign's wall time against the 60 s target for
 100 trials on 2 workers (with a progress line per finished trial on stderr
 and the machine's load before and after, since the machine may be shared),
@@ -34,9 +34,11 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--profile-steps", type=int, default=20)
+    ap.add_argument("--em-init", choices=["kmeans", "belief"], default="kmeans",
+                    help="EM start of the mixture filters (the campaign's --em-init; default kmeans)")
     args = ap.parse_args()
     print(f"Machine: {machine_line()}\n")
-    cfg = DuffingConfig()
+    cfg = DuffingConfig(em_init=args.em_init)
     t_start = time.perf_counter()
 
     def progress(done, total):
@@ -48,7 +50,8 @@ def main() -> None:
         run_campaign(cfg, Path(d) / "c", trials=args.trials, workers=args.workers, progress=progress)
         wall = time.perf_counter() - t0
     load_after = load()
-    print(f"**Default campaign ({', '.join(cfg.filters)}), {args.trials} trials, {args.workers} workers**\n")
+    print(f"**Default campaign ({', '.join(cfg.filters)}; --em-init {cfg.em_init}), {args.trials} trials, "
+          f"{args.workers} workers**\n")
     print_table(
         ["measurement", "value", "target"],
         [
@@ -58,7 +61,7 @@ def main() -> None:
             ["load average (1, 5, 15 min) before / after", f"{load_before} / {load_after}", ""],
         ],
     )
-    pcfg = DuffingConfig(steps=args.profile_steps)
+    pcfg = DuffingConfig(steps=args.profile_steps, em_init=args.em_init)
     prof = cProfile.Profile()
     prof.enable()
     t0 = time.perf_counter()

@@ -5,7 +5,10 @@ Needs FilterPy (the ``test`` extra).  Prints a Markdown table of median times
 (interleaved repeats, one process) and the ratios to FilterPy:
 
 - ``run_filter`` with the Kalman update, 2-state constant velocity, scalar
-  sensor, 1000 steps, per step, against FilterPy's ``predict`` + ``update``;
+  sensor, 1000 steps, per step, against FilterPy's ``predict`` + ``update``
+  (after ~70 steps the covariance recursion reaches its floating-point fixed
+  point and ``run_filter`` reuses it), and the first 50 steps alone (every
+  step computes the covariance);
 - ``kalman_update`` alone against ``KalmanFilter.update``;
 - ``gsf_update`` at M = 10, n = 2 against a loop of 10 FilterPy updates.
 """
@@ -44,9 +47,9 @@ def main(rounds: int = 7) -> None:
         kf.x, kf.P = x0, P0
         kf.update(y)
 
-    def fp_run():
+    def fp_run(steps=T):
         kf.x, kf.P = x0, P0
-        for k in range(T):
+        for k in range(steps):
             kf.predict()
             kf.update(ys[k])
 
@@ -67,12 +70,15 @@ def main(rounds: int = 7) -> None:
     cases = {
         "run_filter (per step)": (lambda: we.run_filter(g, dyn, meas, ys), T),
         "FilterPy predict+update (per step)": (fp_run, T),
+        # the first 50 steps: the covariance has not reached its fixed point, every step computes it
+        "run_filter 50 steps (per step)": (lambda: we.run_filter(g, dyn, meas, ys[:50]), 50),
+        "FilterPy 50 steps (per step)": (lambda: fp_run(50), 50),
         "kalman_update": (lambda: we.kalman_update(g, meas, y), 1),
         "FilterPy update": (fp_update, 1),
         "gsf_update M=10": (lambda: we.gsf_update(mix, meas, y), 1),
         "FilterPy update loop M=10": (fp_gsf, 1),
     }
-    number = {k: (3 if per > 1 else 2000) for k, (_, per) in cases.items()}
+    number = {k: max(3, 3000 // per) for k, (_, per) in cases.items()}
     times = {k: [] for k in cases}
     for _ in range(rounds):  # interleaved, so that load changes hit every case alike
         for k, (fn, per) in cases.items():
@@ -81,6 +87,7 @@ def main(rounds: int = 7) -> None:
     ratio = {  # per-round ratios, then their median (robust to the load of a shared machine)
         a: float(np.median(np.array(times[a]) / np.array(times[b])))
         for a, b in [("run_filter (per step)", "FilterPy predict+update (per step)"),
+                     ("run_filter 50 steps (per step)", "FilterPy 50 steps (per step)"),
                      ("kalman_update", "FilterPy update"), ("gsf_update M=10", "FilterPy update loop M=10")]
     }
     load = os.getloadavg()
@@ -89,6 +96,9 @@ def main(rounds: int = 7) -> None:
         ["case", "ours (us)", "FilterPy (us)", "ratio ours / FilterPy", "target"],
         [["run_filter, Kalman, 1000 steps, per step", f"{med['run_filter (per step)']:.1f}",
           f"{med['FilterPy predict+update (per step)']:.1f}", f"{ratio['run_filter (per step)']:.2f}", "<= 1"],
+         ["run_filter, first 50 steps (covariance not yet converged), per step",
+          f"{med['run_filter 50 steps (per step)']:.1f}", f"{med['FilterPy 50 steps (per step)']:.1f}",
+          f"{ratio['run_filter 50 steps (per step)']:.2f}", "(no target)"],
          ["kalman_update vs KalmanFilter.update", f"{med['kalman_update']:.1f}", f"{med['FilterPy update']:.1f}",
           f"{ratio['kalman_update']:.2f}", "<= 1.5"],
          ["gsf_update M=10, n=2 vs 10 FilterPy updates", f"{med['gsf_update M=10']:.1f}",

@@ -2,8 +2,11 @@
 
 Run:  python benchmarks/bench_trials.py [--trials 1000] [--steps 100]
 Needs FilterPy (the ``test`` extra).  Prints a Markdown table of the time per
-trial-step (median of repeats) and the speed-up; the loops are timed on a
-subset of trials (their cost per trial-step does not depend on B).
+trial-step (median of interleaved rounds) and the speed-up (median of the per-round ratios); the loops are timed on a
+subset of trials (their cost per trial-step does not depend on B).  The Kalman
+filter runs twice: every trial from one prior (``GaussianTrials.repeat``, as
+in a Monte Carlo study: the covariance part is then the same for all trials
+and computed once per step) and from B distinct priors (computed B times).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     from filterpy.kalman import KalmanFilter
 
@@ -46,19 +49,18 @@ def main() -> None:
     dyn, meas = we.LinearDynamics(F, Q), we.LinearMeasurement(C, R)
     ys = rng.standard_normal((B, T, 1))
     g = we.Gaussian([0.0, 1.0], np.eye(2))
-    gt = we.GaussianTrials.repeat(g, B)
+    gt = we.GaussianTrials.repeat(g, B)  # one prior for all trials: the covariance part is computed once
+    A = rng.standard_normal((B, 2, 2))
+    gd = we.GaussianTrials(rng.standard_normal((B, 2)), A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(2))  # distinct
     sub = max(1, min(B, 20))  # trials of the loops
 
-    def fp_loop():
+    def fp_loop(belief=gt):
         for b in range(sub):
             kf = KalmanFilter(dim_x=2, dim_z=1)
-            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = g.mean.copy(), g.cov.copy(), F, Q, C, R
+            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = belief.means[b].copy(), belief.covs[b].copy(), F, Q, C, R
             for k in range(T):
                 kf.predict()
                 kf.update(ys[b, k])
-
-    t_batch = _median_time(lambda: we.run_filter_trials(gt, dyn, meas, ys), args.repeats) / (B * T)
-    t_fp = _median_time(fp_loop, args.repeats) / (sub * T)
 
     M = 10
     mix = we.GaussianMixture(rng.dirichlet(np.ones(M)), rng.standard_normal((M, 2)),
@@ -71,17 +73,28 @@ def main() -> None:
             for k in range(T):
                 belief = we.gsf_update(we.predict(belief, dyn), meas, ys[b, k])
 
-    t_gbatch = _median_time(lambda: we.run_filter_trials(mt, dyn, meas, ys), args.repeats) / (B * T)
-    t_gloop = _median_time(gsf_loop, args.repeats) / (sub * T)
+    cases = {"kalman": (lambda: we.run_filter_trials(gt, dyn, meas, ys), fp_loop),
+             "kalman_distinct": (lambda: we.run_filter_trials(gd, dyn, meas, ys), lambda: fp_loop(gd)),
+             "gsf": (lambda: we.run_filter_trials(mt, dyn, meas, ys), gsf_loop)}
+    per = {name: ([], []) for name in cases}
+    for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
+        for name, (batched, loop) in cases.items():
+            per[name][0].append(_median_time(batched, 1) / (B * T))
+            per[name][1].append(_median_time(loop, 1) / (sub * T))
+    (t_batch, t_fp), (t_dbatch, t_dfp), (t_gbatch, t_gloop) = ((float(np.median(a)), float(np.median(b)))
+                                                               for a, b in per.values())
+    ratio = {name: float(np.median(np.divide(b, a))) for name, (a, b) in per.items()}
     load = os.getloadavg()
     print(f"machine: {machine_line()}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(f"B = {B} trials, T = {T} steps, 2-state constant velocity, scalar sensor; loops over {sub} trials")
     print_table(
         ["filter", "batched (us / trial-step)", "per-trial loop (us / trial-step)", "speed-up", "target"],
-        [["Kalman: run_filter_trials vs FilterPy predict+update", f"{t_batch * 1e6:.2f}", f"{t_fp * 1e6:.1f}",
-          f"{t_fp / t_batch:.0f}x", ">= 50x"],
+        [["Kalman, one prior: run_filter_trials vs FilterPy predict+update", f"{t_batch * 1e6:.2f}",
+          f"{t_fp * 1e6:.1f}", f"{ratio['kalman']:.0f}x", ">= 50x"],
+         ["Kalman, B distinct priors: the same", f"{t_dbatch * 1e6:.2f}", f"{t_dfp * 1e6:.1f}",
+          f"{ratio['kalman_distinct']:.0f}x", ">= 50x"],
          [f"GSF M={M}: run_filter_trials vs predict+gsf_update loop", f"{t_gbatch * 1e6:.2f}",
-          f"{t_gloop * 1e6:.1f}", f"{t_gloop / t_gbatch:.0f}x", ">= 30x"]],
+          f"{t_gloop * 1e6:.1f}", f"{ratio['gsf']:.0f}x", ">= 30x"]],
     )
 
 

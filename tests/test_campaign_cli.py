@@ -79,6 +79,15 @@ def test_empty_filters_are_refused(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_em_init_reaches_the_config_and_a_bad_one_is_refused(tmp_path, capsys):
+    assert duffing(tmp_path / "w", "--em-init", "belief") == 0
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["config"]["em_init"] == "belief"
+    with pytest.raises(SystemExit) as exc:
+        duffing(tmp_path / "o", "--em-init", "random")
+    assert exc.value.code == 2 and "--em-init: invalid choice: 'random'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_scheduler_that_is_not_an_address_is_refused_before_the_folder(tmp_path, capsys):
     assert duffing(tmp_path / "out", "--scheduler", "not-an-address") == 2
     assert one_error_line(capsys) == "--scheduler must be an address like tcp://host:8786; got 'not-an-address'"

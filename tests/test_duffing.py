@@ -73,6 +73,7 @@ def test_unscented_transform_matches_filterpy():
         (dict(x0=(0.0, float("inf"))), "x0 must be two finite numbers"),
         (dict(steps=2.5), "steps must be an integer"),
         (dict(linearization="second-order"), "linearization must be one of unscented, first-order"),
+        (dict(em_init="random"), "em_init must be one of belief, kmeans; got 'random'"),
     ],
 )
 def test_config_validation(kwargs, pattern):
@@ -94,6 +95,25 @@ def test_trial_is_deterministic_and_independent_of_filter_subset():
     assert a["truth"] == sub["truth"]
     other = run_trial(DuffingConfig(**SMALL, seed=4), 1)
     assert other["truth"] != a["truth"]
+
+
+def test_em_init_changes_only_the_mixture_filters_prediction(monkeypatch):
+    """--em-init belief reaches predict_monte_carlo of the mixture filters; PF and UKF are untouched."""
+    from wasserstein_est import prediction
+
+    inits = []
+    real = prediction.predict_monte_carlo
+    monkeypatch.setattr("wasserstein_est.experiments.duffing.filters.predict_monte_carlo",
+                        lambda *a, **k: inits.append(k["init_params"]) or real(*a, **k))
+    cold = run_trial(DuffingConfig(**SMALL, seed=6), 0)
+    assert set(inits) == {"kmeans"}
+    inits.clear()
+    warm = run_trial(DuffingConfig(**SMALL, seed=6, em_init="belief"), 0)
+    assert set(inits) == {"belief"} and len(inits) == 3 * SMALL["steps"]  # gsf, ngsf, ngsf_tr at every step
+    for name in ("pf", "ukf"):
+        assert warm["filters"][name]["means"] == cold["filters"][name]["means"]
+    assert warm["filters"]["gsf"]["means"][0] == cold["filters"]["gsf"]["means"][0]  # step 0: a Gaussian belief
+    assert warm["filters"]["gsf"]["means"][-1] != cold["filters"]["gsf"]["means"][-1]
 
 
 def test_same_seed_same_numbers_serial_processes_and_dask(tmp_path):

@@ -170,6 +170,65 @@ def test_monte_carlo_prediction_with_process_noise_matches_the_exact_linear_pred
     np.testing.assert_allclose(res.mixture.mean, res.particles.mean(axis=0), rtol=1e-10, atol=1e-12)
 
 
+def test_belief_warm_start_is_the_per_component_prediction_and_keeps_the_draws():
+    """init_params="belief": EM starts at each component's propagated sample moments (same draws as kmeans)."""
+    from sklearn.mixture._gaussian_mixture import _estimate_gaussian_parameters
+
+    from wasserstein_est.prediction import _labelled_start
+
+    rng = np.random.default_rng(7)
+    covs = np.stack([_spd(rng, 2, 0.05) for _ in range(3)])
+    mix = GaussianMixture([0.2, 0.3, 0.5], [[-6.0, 0.0], [0.0, 6.0], [6.0, 0.0]], covs)
+    dyn = LinearDynamics(np.array([[1.0, 0.5], [0.0, 0.9]]), 0.01 * np.eye(2))
+    N = 6000
+    warm = predict_monte_carlo(mix, dyn, n_samples=N, n_components=3, rng=4, init_params="belief")
+    cold = predict_monte_carlo(mix, dyn, n_samples=N, n_components=3, rng=4)
+    assert (warm.init, cold.init) == ("belief", "kmeans")
+    np.testing.assert_array_equal(warm.particles, cold.particles)  # the same draws, in the same order
+    # well-separated components: the fit is the exact per-component prediction, to Monte Carlo error
+    exact = predict(mix, dyn)
+    order = np.argsort(warm.mixture.means[:, 0])
+    se = np.sqrt(np.einsum("mii->mi", exact.covs) / (N * mix.weights[:, None]))
+    assert np.all(np.abs(warm.mixture.means[order] - exact.means) < 5 * se)
+    # a sample covariance's standard error: sqrt((P_ii P_jj + P_ij^2) / N_i) <= sqrt(2 / N_i) max_i P_ii
+    cov_se = np.sqrt(2.0 / (N * mix.weights)) * np.einsum("mii->mi", exact.covs).max(axis=1)
+    assert np.all(np.abs(warm.mixture.covs[order] - exact.covs) < 5 * cov_se[:, None, None])
+    np.testing.assert_allclose(warm.mixture.weights[order], mix.weights, atol=0.03)
+    # the start: scikit-learn's own estimate from one-hot responsibilities (its init_params machinery)
+    points, labels = mix._sample_labelled(500, np.random.default_rng(1))
+    start = _labelled_start(points, labels, 3, 1e-6)
+    resp = np.eye(3)[labels]
+    nk, means, sk_covs = _estimate_gaussian_parameters(points, resp, 1e-6, "full")
+    np.testing.assert_allclose(start.means, means, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(start.covs, sk_covs, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(start.weights, (np.bincount(labels, minlength=3) + 1) / 503, rtol=1e-15)
+    # a Gaussian belief, or a mixture of another size, runs k-means (recorded)
+    assert predict_monte_carlo(Gaussian([0.0, 0.0], np.eye(2)), dyn, n_samples=200, n_components=3, rng=0,
+                               init_params="belief").init == "kmeans"
+    assert predict_monte_carlo(mix, dyn, n_samples=200, n_components=2, rng=0, init_params="belief").init == "kmeans"
+
+
+def test_belief_warm_start_survives_empty_components():
+    """A component with no (or too few) samples starts at the cloud's moments with weight 1 / (N + M)."""
+    from wasserstein_est.prediction import _labelled_start
+
+    mix = GaussianMixture([0.5, 0.5 - 1e-300, 1e-300], [[0.0, 0.0], [3.0, 0.0], [9.0, 9.0]],
+                          np.repeat(0.1 * np.eye(2)[None], 3, 0))
+    res = predict_monte_carlo(mix, duffing_dynamics(0.5), n_samples=400, n_components=3, rng=2,
+                              init_params="belief")
+    assert res.init == "belief" and np.isfinite(res.mixture.weights).all() and res.converged
+    points, labels = mix._sample_labelled(400, np.random.default_rng(3))
+    start = _labelled_start(points, labels, 3, 1e-6)
+    assert start.weights[2] == 1 / 403
+    np.testing.assert_allclose(start.means[2], points.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(start.covs[2], np.cov(points.T, bias=True) + 1e-6 * np.eye(2), rtol=1e-10)
+    with pytest.raises(SolverFailedError, match="start covariance .* is singular") as info:
+        _labelled_start(np.ones((40, 2)), np.zeros(40, int), 2, 0.0)
+    assert info.value.status == "fit_failed"
+    with pytest.raises(ValueError, match="init_mixture must be a GaussianMixture of n_components = 2"):
+        fit_mixture(points, 2, init_mixture=mix)
+
+
 def test_fit_failure_is_a_solver_error_and_bad_fit_options_are_value_errors():
     cloud = np.ones((50, 2))  # collapsed cloud, no regularization: EM's covariances are singular
     with pytest.raises(SolverFailedError, match="mixture fit failed") as info:

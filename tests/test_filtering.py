@@ -174,7 +174,7 @@ def test_duffing_gsf_and_ukf_filters_are_run_filter():
     prior, meas, dyn = Gaussian(np.asarray(cfg.x0, float), np.eye(2)), cfg.measurement(), duffing_dynamics(cfg.dt)
     gsf = run_filter(prior, dyn, meas, ys, update="gsf", predict_method="monte-carlo", linearization=cfg.linearization,
                      predict_options=dict(n_samples=cfg.particles, n_components=cfg.components,
-                                          rng=streams[1 + FILTER_NAMES.index("gsf")]))
+                                          init_params=cfg.em_init, rng=streams[1 + FILTER_NAMES.index("gsf")]))
     ukf = run_filter(prior, dyn, meas, ys, update="kalman", predict_method="unscented", linearization="unscented",
                      predict_options=dict(unscented_params={"kappa": 3.0 - 2}))  # the Duffing UKF: kappa = 3 - n
     # the same calls on the same random stream: identical numbers

@@ -133,6 +133,59 @@ def test_trial_errors_name_the_trial_and_the_argument():
         we.GaussianTrials.repeat(we.Gaussian([0.0], [[1.0]]), 0)
 
 
+@pytest.mark.parametrize("m", [1, 2])
+def test_trials_from_one_prior_compute_the_covariance_part_once(m, monkeypatch):
+    """B trials from one prior share every covariance until a missing row splits them: computed once, same numbers."""
+    from wasserstein_est import trials
+
+    sizes = []
+    name = "_scalar_covariance_part" if m == 1 else "_covariance_part"
+    real = getattr(trials, name)
+    monkeypatch.setattr(trials, name, lambda covs, *a: sizes.append(covs.shape[0]) or real(covs, *a))
+    rng = np.random.default_rng(20 + m)
+    meas = we.LinearMeasurement(np.eye(m, 2) + 0.1, 0.3 * np.eye(m))
+    B, T, M = 5, 12, 3
+    ys = rng.standard_normal((B, T, m))
+    ys[3, 6] = np.nan  # after step 6, trial 3's covariances differ from the others'
+    gt = we.GaussianTrials.repeat(we.Gaussian([0.0, 1.0], np.eye(2)), B)
+    run = we.run_filter_trials(gt, DYN, meas, ys)
+    assert sizes[:7] == [1] * 7 and sizes[7:] == [B] * (T - 7)
+    mix = we.GaussianMixture([0.2, 0.3, 0.5], rng.standard_normal((M, 2)), np.stack([np.eye(2), 2 * np.eye(2),
+                                                                                      0.5 * np.eye(2)]))
+    sizes.clear()
+    mrun = we.run_filter_trials(we.MixtureTrials.repeat(mix, B), DYN, meas, ys)
+    assert sizes[:7] == [M] * 7 and sizes[7:] == [B * M] * (T - 7)
+    for b in range(B):
+        ref = we.run_filter(gt.trial(b), DYN, meas, ys[b])
+        np.testing.assert_allclose(run.means[b], ref.means, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(run.covs[b], ref.covs, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(run.log_likelihoods[b], ref.log_likelihoods, rtol=0, atol=1e-12)
+        mref = we.run_filter(mix, DYN, meas, ys[b], update="gsf")
+        np.testing.assert_allclose(mrun.means[b], mref.means, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(mrun.log_likelihoods[b], mref.log_likelihoods, rtol=0, atol=1e-12)
+
+
+def test_trials_reuse_the_covariance_part_at_the_fixed_point(monkeypatch):
+    """Distinct priors: once the stacked covariances repeat bit for bit, the part is reused (same numbers)."""
+    from wasserstein_est import trials
+
+    calls = []
+    real = trials._scalar_covariance_part
+    monkeypatch.setattr(trials, "_scalar_covariance_part", lambda covs, *a: calls.append(1) or real(covs, *a))
+    rng = np.random.default_rng(30)
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    B, T = 4, 300
+    gt = _gaussians(rng, B)
+    ys = rng.standard_normal((B, T, 1))
+    run = we.run_filter_trials(gt, DYN, meas, ys)
+    assert len(calls) < T // 2  # the recursion converges within ~100 steps
+    for b in range(B):
+        ref = we.run_filter(gt.trial(b), DYN, meas, ys[b])
+        np.testing.assert_allclose(run.means[b], ref.means, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(run.covs[b], ref.covs, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(run.log_likelihoods[b], ref.log_likelihoods, rtol=0, atol=1e-12)
+
+
 def test_fast_kernel_equals_the_guarded_general_update():
     rng = np.random.default_rng(7)
     for m in (1, 2, 3):
@@ -169,6 +222,58 @@ def test_run_filter_fast_path_equals_the_general_loop(update_first):
     np.testing.assert_allclose(fast.log_likelihoods, ref.log_likelihoods, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.stack([p.cov for p in fast.priors]), np.stack([p.cov for p in ref.priors]),
                                rtol=0, atol=1e-12)
+
+
+def _kernel_loop(g, dyn, meas, ys):
+    """run_filter's recursion by hand: the prediction's formulas and kalman_step (the same kernel) per step."""
+    mean, cov, out = g.mean, g.cov, []
+    for y in ys:
+        P = dyn.F @ cov @ dyn.F.T
+        P = 0.5 * (P + P.T) + dyn.Q
+        prior = we.Gaussian(mean @ dyn.F.T, P)
+        if np.isnan(y).all():
+            mean, cov = prior.mean, prior.cov
+            out.append((mean, cov, 0.0))
+            continue
+        step = we.kalman_step(prior, meas, y)
+        mean, cov = step.posterior.mean, step.posterior.cov
+        out.append((mean, cov, step.log_likelihood))
+    return out
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
+    """Past the Riccati recursion's floating-point fixed point the covariance part is reused: same bits."""
+    rng = np.random.default_rng(10 + m)
+    meas = we.LinearMeasurement(np.eye(m, 2) + 0.1, 0.5 * np.eye(m))
+    ys = rng.standard_normal((400, m))
+    ys[[50, 250, 251]] = np.nan  # missing steps before and after the fixed point
+    g = we.Gaussian([0.0, 1.0], np.eye(2))
+    run = we.run_filter(g, DYN, meas, ys)
+    ref = _kernel_loop(g, DYN, meas, ys)
+    np.testing.assert_array_equal(run.means, [r[0] for r in ref])
+    np.testing.assert_array_equal(run.covs, [r[1] for r in ref])
+    np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
+    # the reuse did happen: late steps share one covariance object, and it is read-only
+    assert run.posteriors[-1].cov is run.posteriors[-2].cov and run.results[-1].gain is run.results[-2].gain
+    assert not run.results[-1].gain.flags.writeable and not run.results[-1].innovation_cov.flags.writeable
+    assert run.results[-1].innovation is not run.results[-2].innovation
+
+
+def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
+    """After the fixed point a measurement the kernel cannot take meets the general update's guard."""
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    ys = np.random.default_rng(12).standard_normal((200, 1))
+    g = we.Gaussian([0.0, 1.0], np.eye(2))
+    far = ys.copy()
+    far[150] = 1e155  # nu^2 / S overflows: the kernel declines, the guarded update names the problem
+    with pytest.raises(ValueError, match=r"y is beyond float64's reach.*max \|y\| = 1e\+155"):
+        we.run_filter(g, DYN, meas, far)
+    near = ys.copy()
+    near[150] = 1.2e154  # nu^2 / S = 1.7e308, within reach: the reused covariance part with the kernel's mean
+    run, ref = we.run_filter(g, DYN, meas, near), _kernel_loop(g, DYN, meas, near)
+    np.testing.assert_array_equal(run.means, [r[0] for r in ref])
+    assert run.log_likelihoods[150] == ref[150][2] and run.log_likelihoods[150] < -8e307
 
 
 def test_run_filter_fast_path_keeps_the_prediction_guard():

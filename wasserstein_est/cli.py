@@ -199,7 +199,7 @@ def _cmd_duffing(args) -> int:
             steps=args.steps, dt=args.dt, x0=args.x0, particles=args.particles, components=args.components,
             measure=args.measure, noise_var=args.noise_var, filters=args.filters, rho=args.rho, noise=args.noise,
             reference_particles=args.reference_particles,
-            pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization,
+            pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization, em_init=args.em_init,
         )
     except ValueError as exc:
         return fail(exc)
@@ -328,6 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
     duf.add_argument("--linearization", choices=["unscented", "first-order"], default=d.linearization,
                      help="per-component linearization of a nonlinear sensor for the mixture filters "
                      "(default unscented)")
+    duf.add_argument("--em-init", choices=["belief", "kmeans"], default=d.em_init,
+                     help="EM start of the mixture filters' Monte Carlo prediction: kmeans (default, scikit-learn's) "
+                     "or belief (the moments of each belief component's propagated samples; faster, and it changes "
+                     "nGSF's results, see the README)")
     duf.add_argument("--noise-var", type=float, default=d.noise_var,
                      help=f"measurement noise variance (default {d.noise_var})")
     duf.add_argument("--filters", type=_parse_filters, default=None,

@@ -248,12 +248,14 @@ class GaussianMixture(_Frozen):
 
     def sample(self, n_samples: int, rng=None) -> np.ndarray:
         """Draw ``n_samples`` points, shape (n_samples, n); singular covariances are fine."""
-        gen = check_rng(rng)
-        n_samples = _check_n_samples(n_samples)
+        return self._sample_labelled(_check_n_samples(n_samples), check_rng(rng))[0]
+
+    def _sample_labelled(self, n_samples: int, gen: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample` (the same draws) with each point's component index, shape (n_samples,)."""
         labels = gen.choice(self.n_components, size=n_samples, p=self._weights)
         z = gen.standard_normal((n_samples, self.dim))
         L = psd_factor(self._covs)  # (M, n, n)
-        return self._means[labels] + np.einsum("kij,kj->ki", L[labels], z)
+        return self._means[labels] + np.einsum("kij,kj->ki", L[labels], z), labels
 
     def component_logpdf(self, x) -> np.ndarray:
         """Per-component log densities, shape (N, M) for x of shape (N, n)."""

@@ -43,7 +43,8 @@ from ._validation import check_rng, freeze
 from .distributions import Gaussian, GaussianMixture
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .gsf import gsf_step
-from .kalman import KalmanStep, _fast_linear_update, _fast_y, check_linearization, kalman_step
+from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
+                     kalman_step)
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
 from .prediction import predict
@@ -168,7 +169,14 @@ def _rows(values, name: str) -> list:
             arr = arr[:, None]  # (T,): one scalar per step
         if arr.ndim != 2:
             raise ValueError(f"{name} must have shape (T, m), or (T,) for scalars; got {values.shape}")
-        rows = list(arr)
+        nan = np.isnan(arr)  # vectorized: one pass over all rows
+        missing = nan.all(axis=1)
+        partly = np.flatnonzero(nan.any(axis=1) & ~missing)
+        if partly.size:
+            raise ValueError(f"{name}[{partly[0]}] is partly NaN; a row is all NaN (no measurement) or finite")
+        if not len(arr):
+            raise ValueError(f"{name} must have at least one row; got none")
+        return [None if m else r for m, r in zip(missing.tolist(), arr)]
     else:
         try:
             rows = [None if r is None else np.atleast_1d(np.asarray(r, dtype=float)) for r in values]
@@ -351,6 +359,13 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     not finite, the step runs the general functions, which raise their own
     errors or return their guarded results; so the outcome equals the
     general loop's (to round-off).
+
+    The covariance recursion does not depend on the data: once a predicted
+    covariance equals the previous one bit for bit (the Riccati recursion's
+    floating-point fixed point, reached after some tens of steps for a
+    detectable, stabilizable model), the covariance, gain and innovation
+    covariance of the previous step are reused and only the mean is updated;
+    the numbers are those of recomputing them, bit for bit.
     """
     if any(r is not None for r in rows):  # the general loop checks these at its first update
         check_linearization(meas, linearization)
@@ -360,51 +375,66 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     FT = F.T
     T = len(rows)
     priors, posts, lls, results = [None] * T, [None] * T, [0.0] * T, [None] * T
+    # the last prediction (its input and output covariances) and the last kernel update's covariance part
+    pred_in = pred_out = part_in = part = None
+    user_errstate = np.geterr()
 
     def step_predict(b: Gaussian) -> Gaussian:
         # not checked finite here: a non-finite prediction makes the kernel decline, and the step then
         # calls checked (the general prediction raises its own error); an unmeasured step checks too
-        P = F @ b.cov @ FT
-        P += P.T
-        P *= 0.5
-        P += Q
+        nonlocal pred_in, pred_out
+        if b.cov is pred_in:
+            P = pred_out
+        else:
+            P = F @ b.cov @ FT
+            P += P.T
+            P *= 0.5
+            P += Q
+            if pred_out is not None and P.tobytes() == pred_out.tobytes():
+                P = pred_out  # the fixed point: the same object, so that the update reuses its part
+            pred_in, pred_out = b.cov, P
         return Gaussian._wrap(b.mean @ FT, P)
 
     def checked(prior: Gaussian, before: Gaussian) -> None:
         if not np.isfinite(prior.mean.sum() + prior.cov.sum()):
-            predict(before, dynamics)  # raises as the general loop does
+            with np.errstate(**user_errstate):
+                predict(before, dynamics)  # raises as the general loop does
 
     src = None  # the belief the current prior was predicted from (None: the validated initial belief)
-    for k in range(T):
-        if not update_first:
-            src, belief = belief, step_predict(belief)
-        prior = belief
-        if rows[k] is None:
-            if src is not None:
-                checked(prior, src)
-            post = prior
-        else:
-            try:
-                y = _fast_y(rows[k], meas)
-            except ValueError as exc:
-                raise ValueError(f"ys[{k}]: {exc}") from None
-            fast = _fast_linear_update(prior.mean, prior.cov, C, R, y, covariance_form)
-            if fast is None:  # outside the kernel's range: the guarded general update
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # the kernel declines on non-finite
+        for k in range(T):
+            if not update_first:
+                src, belief = belief, step_predict(belief)
+            prior = belief
+            if rows[k] is None:
                 if src is not None:
                     checked(prior, src)
-                res = kalman_step(prior, meas, y, covariance_form=covariance_form, linearization=linearization,
-                                  unscented_params=unscented_params)
+                post = prior
             else:
-                mean, cov, gain, nu, S, ll = fast
-                res = KalmanStep(Gaussian._wrap(mean, cov), gain, nu, S, ll)
-            post = res.posterior
-            lls[k] = res.log_likelihood
-            results[k] = res
-        priors[k] = prior
-        posts[k] = post
-        belief = post
-        if update_first and k < T - 1:
-            src, belief = post, step_predict(post)
+                try:
+                    y = _fast_y(rows[k], meas)
+                except ValueError as exc:
+                    raise ValueError(f"ys[{k}]: {exc}") from None
+                if prior.cov is not part_in:
+                    part_in, part = prior.cov, _fast_covariance_part(prior.cov, C, R, covariance_form)
+                moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)
+                if moved is None:  # outside the kernel's range: the guarded general update
+                    if src is not None:
+                        checked(prior, src)
+                    with np.errstate(**user_errstate):
+                        res = kalman_step(prior, meas, y, covariance_form=covariance_form,
+                                          linearization=linearization, unscented_params=unscented_params)
+                else:
+                    mean, nu, ll = moved
+                    res = KalmanStep(Gaussian._wrap(mean, part.post_cov), part.gain, nu, part.S, ll)
+                post = res.posterior
+                lls[k] = res.log_likelihood
+                results[k] = res
+            priors[k] = prior
+            posts[k] = post
+            belief = post
+            if update_first and k < T - 1:
+                src, belief = post, step_predict(post)
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))

@@ -21,14 +21,14 @@ the Gaussian-sum update is the same code without a Python loop.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import math
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
-from ._validation import PSD_RTOL, as_measurement_batch, check_array
+from ._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
 from .distributions import Gaussian, _LOG_2PI
 from .linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
@@ -226,14 +226,43 @@ def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
     :func:`linear_update_batch`, whose guards decide).  The formulas are
     those of :func:`linear_update_batch` with ``M = 1``: the nearest component is the
     only one, so the relative Mahalanobis distance is zero and the weights' reach test is void.
+    It is :func:`_fast_covariance_part` followed by :func:`_fast_mean_part`.
     """
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _fast_linear_update_unchecked(mean, cov, C, R, y, covariance_form)
+        part = _fast_covariance_part(cov, C, R, covariance_form)
+        moved = None if part is None else _fast_mean_part(mean, y, C, part)
+    if moved is None:
+        return None
+    post_mean, nu, loglik = moved
+    return post_mean, part.post_cov, part.gain, nu, part.S, loglik
 
 
-def _fast_linear_update_unchecked(mean, cov, C, R, y, covariance_form):
+class _CovariancePart(NamedTuple):
+    """What the kernel computes from the prior covariance alone, for a constant sensor.
+
+    The Kalman covariance recursion does not see the data, so a run whose
+    prior covariance repeats bit for bit (a time-invariant model whose Riccati
+    recursion has reached its floating-point fixed point) may reuse this part
+    and compute only :func:`_fast_mean_part`: the numbers are those of a
+    recomputation, bit for bit.
+    """
+
+    post_cov: np.ndarray  #: the posterior covariance (n, n), read-only
+    gain: np.ndarray  #: K (n, m), read-only
+    S: np.ndarray  #: C P C^T + R (m, m), read-only
+    chol: np.ndarray | None  #: lower Cholesky factor of S, None for the scalar-sensor form (``gain[:, 0]`` and
+    #: ``S[0, 0]`` suffice there)
+    log_norm: float  #: log det S + m log(2 pi)
+
+
+def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | None:
+    """The covariance, gain and innovation covariance of the kernel, or None outside its range.
+
+    Call under ``np.errstate`` ignoring overflow, invalid and divide (a
+    non-finite intermediate makes it decline).
+    """
     if C.shape[0] == 1 and covariance_form == "joseph":
-        return _fast_scalar_update(mean, cov, C[0], R[0, 0], y[0])
+        return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
@@ -243,11 +272,8 @@ def _fast_linear_update_unchecked(mean, cov, C, R, y, covariance_form):
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
         return None
-    nu = y - C @ mean
-    X, info = dpotrs(L, np.column_stack((CP, nu)), lower=1)
-    gain = X[:, :-1].T  # (n, m) = P C^T S^-1
-    loglik = -0.5 * (nu @ X[:, -1] + 2.0 * np.log(L.diagonal()).sum() + C.shape[0] * _LOG_2PI)
-    post_mean = mean + gain @ nu
+    X, info = dpotrs(L, CP, lower=1)
+    gain = X.T  # (n, m) = P C^T S^-1
     if covariance_form == "joseph":
         # Gram form F F^T, F = [(I - K C) L_P, K L_R], as joseph_covariance: PSD to round-off of the result
         LP, info_p = dpotrf(cov, lower=1, clean=1)
@@ -259,36 +285,58 @@ def _fast_linear_update_unchecked(mean, cov, C, R, y, covariance_form):
     else:
         post_cov = cov - gain @ CP
         post_cov = 0.5 * (post_cov + post_cov.T)
-    # a non-finite gain makes the posterior covariance non-finite, so two sums cover every result
-    if not math.isfinite(loglik + post_mean.sum() + post_cov.sum()):
+    # a non-finite gain makes the posterior covariance non-finite, so one sum covers both
+    if not math.isfinite(post_cov.sum()):
         return None
     if covariance_form == "standard":
         _check_standard_form(post_cov[None])
-    return post_mean, post_cov, gain, nu, S, float(loglik)
+    log_norm = 2.0 * float(np.log(L.diagonal()).sum()) + C.shape[0] * _LOG_2PI
+    return _CovariancePart(freeze(post_cov), freeze(gain), freeze(S), L, log_norm)
 
 
-def _fast_scalar_update(mean, cov, c, r, y):
-    """The Joseph-form kernel for a scalar sensor y = c^T x + n, n ~ N(0, r): S is a number."""
+def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
+    """The Joseph-form covariance part for a scalar sensor y = c^T x + n, n ~ N(0, r): S is a number."""
     Pc = cov @ c  # P c = (c^T P)^T, P symmetric
-    s = Pc @ c + r
+    s = float(Pc @ c) + r  # Python floats from here: cheaper than NumPy scalars
     if not _FAST_RANGE[0] < s < _FAST_RANGE[1]:  # not positive definite, not finite, or needs scaling
         return None
-    nu = y - mean @ c
     k = Pc / s  # the gain, (n,)
     LP, info = dpotrf(cov, lower=1, clean=1)
     if info != 0:  # singular P: the eigendecomposition factor of the general path
         return None
-    n = len(mean)
+    n = len(c)
     F = np.empty((n, n + 1))  # [(I - k c^T) L_P, k sqrt(r)], as joseph_covariance
     F[:, :n] = LP - np.multiply.outer(k, c @ LP)
     F[:, n] = k * math.sqrt(r) if r > 0.0 else 0.0
-    post_mean = mean + k * nu
-    loglik = -0.5 * (nu * nu / s + math.log(s) + _LOG_2PI)
-    # one test for all: |F|^2 finite makes every entry of F F^T finite (Cauchy-Schwarz); NaN propagates
-    if not math.isfinite(loglik + np.vdot(F, F) + post_mean @ post_mean):
+    # |F|^2 finite makes every entry of F F^T finite (Cauchy-Schwarz); NaN propagates
+    if not math.isfinite(np.vdot(F, F)):
         return None
     post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
-    return post_mean, post_cov, k[:, None], np.array([nu]), np.array([[s]]), float(loglik)
+    return _CovariancePart(freeze(post_cov), freeze(k[:, None]), freeze(np.array([[s]])), None,
+                           math.log(s) + _LOG_2PI)
+
+
+def _fast_mean_part(mean, y, C, part: _CovariancePart):
+    r"""``(post_mean, innovation, log_likelihood)`` of the kernel given its covariance part, or None.
+
+    .. math:: \nu = y - C x, \quad x^+ = x + K \nu, \quad
+              \log p(y) = -\tfrac12 (\nu^T S^{-1} \nu + \log\det S + m \log 2\pi).
+
+    None when a result is not finite (the caller runs the guarded update).
+    """
+    if part.chol is None:  # scalar sensor
+        nu = y[0] - mean @ C[0]
+        post_mean = mean + part.gain[:, 0] * nu
+        loglik = -0.5 * (nu * nu / part.S[0, 0] + part.log_norm)
+        nu = np.array([nu])
+    else:
+        nu = y - C @ mean
+        z, _ = dpotrs(part.chol, nu, lower=1)
+        post_mean = mean + part.gain @ nu
+        loglik = -0.5 * (nu @ z + part.log_norm)
+    if not math.isfinite(loglik + post_mean @ post_mean):
+        return None
+    return post_mean, nu, float(loglik)
 
 
 def _check_standard_form(post_covs: np.ndarray) -> None:
@@ -374,16 +422,27 @@ def kalman_step(
     ValueError
         As :func:`kalman_update`.
     """
+    yv, fast = _checked_fast_update(prior, meas, y, covariance_form, linearization)
+    if fast is not None:
+        mean, cov, gain, nu, S, loglik = fast
+        return KalmanStep(Gaussian._wrap(mean, cov), gain, nu, S, loglik)
+    return _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params)
+
+
+def _checked_fast_update(prior, meas, y, covariance_form, linearization):
+    """The argument checks of :func:`kalman_step`; returns (validated y, the kernel's result or None)."""
     _check_pair(prior, meas, allow_nonlinear=True)
     check_linearization(meas, linearization)
     yv = _fast_y(y, meas)
     if covariance_form not in ("joseph", "standard"):
         raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
-    if type(meas) is LinearMeasurement:
-        fast = _fast_linear_update(prior.mean, prior.cov, meas.C, meas.R, yv, covariance_form)
-        if fast is not None:
-            mean, cov, gain, nu, S, loglik = fast
-            return KalmanStep(Gaussian._wrap(mean, cov), gain, nu, S, loglik)
+    if type(meas) is not LinearMeasurement:
+        return yv, None
+    return yv, _fast_linear_update(prior.mean, prior.cov, meas.C, meas.R, yv, covariance_form)
+
+
+def _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params) -> KalmanStep:
+    """:func:`kalman_step` by :func:`linear_update_batch` (any sensor; its guards raise or rescale)."""
     C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization, unscented_params)
     b = linear_update_batch(
         prior.mean[None],
@@ -441,8 +500,10 @@ def kalman_update(
     array([[0.5, 0. ],
            [0. , 1. ]])
     """
-    return kalman_step(prior, meas, y, covariance_form=covariance_form, linearization=linearization,
-                       unscented_params=unscented_params).posterior
+    yv, fast = _checked_fast_update(prior, meas, y, covariance_form, linearization)
+    if fast is not None:  # the kernel's posterior, without the KalmanStep record
+        return Gaussian._wrap(fast[0], fast[1])
+    return _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params).posterior
 
 
 def kalman_gains(

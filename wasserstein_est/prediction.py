@@ -40,7 +40,7 @@ from ._validation import check_covariance, check_rng, freeze
 from .distributions import Gaussian, GaussianMixture, _check_n_samples
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .errors import SolverFailedError
-from .linalg import symmetric_part
+from .linalg import cholesky_or_raise, symmetric_part
 from .unscented import unscented_transform
 
 PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
@@ -63,10 +63,12 @@ class MonteCarloPrediction:
     particles: np.ndarray  #: the propagated samples, process noise included, (N, n), read-only
     converged: bool  #: EM converged (a non-converged fit is still returned; check this flag)
     n_iter: int  #: EM iterations
+    init: str = "kmeans"  #: EM's initialization: ``init_params`` as used (``"belief"`` or scikit-learn's)
 
 
 def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6, max_iter: int = 100,
-                tol: float = 1e-3, n_init: int = 1, init_params: str = "kmeans") -> MixtureFit:
+                tol: float = 1e-3, n_init: int = 1, init_params: str = "kmeans",
+                init_mixture: GaussianMixture | None = None) -> MixtureFit:
     """Fit a full-covariance Gaussian mixture to points (N, n) with scikit-learn's EM.
 
     Parameters
@@ -78,6 +80,11 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
         ``random_state`` of the fit (initialization).
     reg_covar, max_iter, tol, n_init, init_params
         scikit-learn's ``GaussianMixture`` options, with its defaults.
+    init_mixture : GaussianMixture, optional
+        EM's starting point (scikit-learn's ``weights_init``, ``means_init``
+        and ``precisions_init``; ``init_params`` is then not used).  It
+        must have ``n_components`` components of dimension n and positive
+        definite covariances.
 
     Returns
     -------
@@ -101,8 +108,17 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
     if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or not 1 <= n_components <= N:
         raise ValueError(f"n_components must be an integer between 1 and the number of samples {N}; "
                          f"got {n_components!r}")
+    start = {}
+    if init_mixture is not None:
+        if not isinstance(init_mixture, GaussianMixture) or init_mixture.n_components != n_components \
+                or init_mixture.dim != points.shape[1]:
+            raise ValueError(f"init_mixture must be a GaussianMixture of n_components = {n_components} components "
+                             f"of dimension {points.shape[1]}; got {init_mixture!r}")
+        L_inv = np.linalg.inv(cholesky_or_raise(init_mixture.covs, "init_mixture.covs"))
+        start = {"weights_init": init_mixture.weights, "means_init": init_mixture.means,
+                 "precisions_init": np.swapaxes(L_inv, -1, -2) @ L_inv}  # P^-1 = L^-T L^-1
     gmm = SkGaussianMixture(int(n_components), covariance_type="full", reg_covar=reg_covar, max_iter=max_iter,
-                            tol=tol, n_init=n_init, init_params=init_params, random_state=seed)
+                            tol=tol, n_init=n_init, init_params=init_params, random_state=seed, **start)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # recorded in MixtureFit.converged instead
@@ -166,13 +182,25 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
         same Generator across steps of a filter (an int re-seeds each call).
     u : array-like (k,), optional
         Control input (linear dynamics with ``B`` only).
-    reg_covar, max_iter, tol, n_init, init_params
+    reg_covar, max_iter, tol, n_init
         EM options of scikit-learn's ``GaussianMixture`` (its defaults).
+    init_params : {"kmeans", "belief", "k-means++", "random", "random_from_data"}
+        EM's initialization.  ``"belief"`` warm-starts EM at the propagated
+        belief: each sample is drawn from one component of a mixture belief
+        with ``n_components`` components, and EM starts from the moments of
+        each component's propagated samples (its Monte Carlo prediction;
+        weights ``(N_i + 1) / (N + M)``, so that no start weight is zero; a
+        component with at most n samples starts at the whole cloud's mean and
+        covariance), with no k-means.  For any other belief (a Gaussian, a
+        mixture of another size) ``"belief"`` runs k-means, recorded in
+        ``init``.  The others are scikit-learn's; the draws are the same for
+        all of them.
 
     Returns
     -------
     MonteCarloPrediction
-        The fitted mixture, the propagated particles and EM's convergence flag.
+        The fitted mixture, the propagated particles, EM's convergence flag and
+        the initialization used.
 
     Raises
     ------
@@ -187,12 +215,59 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     gen = check_rng(rng)
     N = _check_n_samples(n_samples)
     flow = _flow(dynamics, u)
-    particles = flow(belief.sample(N, gen))
+    warm = init_params == "belief"
+    if warm and isinstance(belief, GaussianMixture) and belief.n_components == n_components:
+        samples, labels = belief._sample_labelled(N, gen)  # the draws of belief.sample
+    else:
+        samples, labels = belief.sample(N, gen), None
+    particles = flow(samples)
     if np.any(dynamics.Q != 0):
         particles = particles + Gaussian._trusted(np.zeros(dynamics.dim_state), dynamics.Q).sample(N, gen)
+    start = None if labels is None else _labelled_start(particles, labels, n_components, reg_covar)
+    used = "belief" if start is not None else ("kmeans" if warm else init_params)
     fit = fit_mixture(particles, n_components, seed=int(gen.integers(2**31 - 1)), reg_covar=reg_covar,
-                      max_iter=max_iter, tol=tol, n_init=n_init, init_params=init_params)
-    return MonteCarloPrediction(fit.mixture, freeze(particles), fit.converged, fit.n_iter)
+                      max_iter=max_iter, tol=tol, n_init=n_init, init_params="kmeans" if warm else init_params,
+                      init_mixture=start)
+    return MonteCarloPrediction(fit.mixture, freeze(particles), fit.converged, fit.n_iter, used)
+
+
+def _labelled_start(points: np.ndarray, labels: np.ndarray, M: int, reg_covar: float) -> GaussianMixture:
+    r"""EM's start from each propagated sample's source component (``init_params="belief"``).
+
+    .. math:: \lambda_i^0 = \frac{N_i + 1}{N + M}, \quad x_i^0 = \bar\xi_i, \quad
+              P_i^0 = \widehat{\mathrm{Cov}}(\xi_i) + r I,
+
+    the sample moments of the :math:`N_i` samples drawn from component i (the
+    whole cloud's when :math:`N_i \le n`), :math:`r` = ``reg_covar`` as in EM.
+
+    Raises
+    ------
+    SolverFailedError
+        With status ``"fit_failed"`` if a start covariance is singular (a
+        degenerate cloud and ``reg_covar = 0``), as EM's own breakdown.
+    """
+    N, n = points.shape
+    counts = np.bincount(labels, minlength=M)
+    mean = points.mean(axis=0)
+    d = points - mean
+    cloud_cov = d.T @ d / N
+    means = np.empty((M, n))
+    covs = np.empty((M, n, n))
+    for i in range(M):
+        if counts[i] > n:
+            own = points[labels == i]
+            means[i] = own.mean(axis=0)
+            d = own - means[i]
+            covs[i] = d.T @ d / counts[i]
+        else:
+            means[i], covs[i] = mean, cloud_cov
+    covs = symmetric_part(covs) + reg_covar * np.eye(n)
+    try:
+        np.linalg.cholesky(covs)
+    except np.linalg.LinAlgError:
+        raise SolverFailedError("mixture fit failed: a start covariance of the belief's propagated components "
+                                "is singular (raise reg_covar)", "fit_failed") from None
+    return GaussianMixture._trusted((counts + 1.0) / (N + M), means, covs)
 
 
 def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_params: dict | None = None,

@@ -288,42 +288,85 @@ class TrialsStep:
     measured: np.ndarray  #: (B,) bool
 
 
-def _linear_kernel(means, covs, C, R, Y):
+def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = None):
     """Batched Kalman update of K components (K, n), (K, n, n) with measurements (K, m).
 
     Returns post means, post covs, log-likelihoods (K,), squared Mahalanobis (K,), and a bool
     mask (K,) of the components the kernel handled (False: send to the per-trial function).
+
+    The covariance part (gains, innovation and posterior covariances) does not see the data.
+    When the covariances repeat with ``period`` bit for bit (trials started from one prior
+    covariance, :meth:`GaussianTrials.repeat`: the K = B x period covariances are B copies
+    of ``period`` ones at every step) it is computed for one period and repeated: the
+    numbers are those of computing it K times.  Likewise a ``cache`` dict (one per run, same
+    sensor) keeps the last covariance part with its covariances: once the stack repeats bit
+    for bit from one step to the next (the Riccati recursion's floating-point fixed point)
+    the part is reused.
     """
     K = means.shape[0]
-    if C.shape[0] == 1:
-        return _scalar_kernel(means, covs, C[0], float(R[0, 0]), Y[:, 0])
+    bits = np.ascontiguousarray(covs).view(np.uint64)
+    if cache is not None and cache.get("bits") is not None and np.array_equal(cache["bits"], bits):
+        part = cache["part"]
+    else:
+        shared = K > period and _repeats(bits, period)
+        part_covs = covs[:period] if shared else covs
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            if C.shape[0] == 1:
+                part = _scalar_covariance_part(part_covs, C[0], float(R[0, 0]))
+            else:
+                part = _covariance_part(part_covs, C, R)
+        if shared:
+            part = tuple(np.tile(a, (K // period,) + (1,) * (a.ndim - 1)) for a in part)
+        if cache is not None:
+            cache["bits"], cache["part"] = bits.copy(), part
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        CP = C @ covs  # (K, m, n)
-        S = symmetric_part(CP @ C.T + R)
-        smax = np.max(np.abs(S), axis=(-2, -1))
-        ok = (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])
-        if not ok.all():
-            S = np.where(ok[:, None, None], S, np.eye(S.shape[-1]))
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:  # find the failing components; the per-trial function names the error
-            eig = np.linalg.eigvalsh(S)[..., 0]
-            ok &= eig > 0
-            L = np.linalg.cholesky(np.where(ok[:, None, None], S, np.eye(S.shape[-1])))
-        nu = Y - means @ C.T  # (K, m)
-        X = chol_solve(L, np.concatenate([CP, nu[..., None]], axis=-1))  # (K, m, n + 1)
-        gains = np.swapaxes(X[..., :-1], -1, -2)
-        maha = np.einsum("ki,ki->k", nu, X[..., -1])
-        loglik = -0.5 * (maha + chol_logdet(L) + C.shape[0] * _LOG_2PI)
-        post_means = means + np.einsum("kij,kj->ki", gains, nu)
-        post_covs = joseph_covariance(covs, gains, C, R)
+        if C.shape[0] == 1:
+            post_means, loglik, maha = _scalar_mean_part(means, Y[:, 0], C[0], *part[:3])
+        else:
+            post_means, loglik, maha = _mean_part(means, Y, C, *part[:3])
+        post_covs, ok = part[3].copy(), part[4].copy()  # the caller may write into its results
         if not np.isfinite(loglik.sum() + post_means.sum() + post_covs.sum()):  # O(1) test where all is finite
             ok &= np.isfinite(loglik + post_means.sum(axis=-1) + post_covs.sum(axis=(-2, -1)))
     if K and not ok.all():
         post_means[~ok] = 0.0
-        post_covs[~ok] = 0.0
+        post_covs = np.where(ok[:, None, None], post_covs, 0.0)
         loglik[~ok] = 0.0
     return post_means, post_covs, loglik, maha, ok
+
+
+def _repeats(bits: np.ndarray, period: int) -> bool:
+    """Whether a stack (K, n, n) (its bits, as uint64) is K / period copies of its first ``period`` matrices."""
+    K = bits.shape[0]
+    if K % period:
+        return False
+    bits = bits.reshape(K // period, period, -1)
+    return bool((bits == bits[:1]).all())
+
+
+def _covariance_part(covs, C, R):
+    """The data-free part of :func:`_linear_kernel` for m > 1: (L of S, log det S, gains, post covs, ok)."""
+    CP = C @ covs  # (K, m, n)
+    S = symmetric_part(CP @ C.T + R)
+    smax = np.max(np.abs(S), axis=(-2, -1))
+    ok = (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])
+    if not ok.all():
+        S = np.where(ok[:, None, None], S, np.eye(S.shape[-1]))
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:  # find the failing components; the per-trial function names the error
+        eig = np.linalg.eigvalsh(S)[..., 0]
+        ok &= eig > 0
+        L = np.linalg.cholesky(np.where(ok[:, None, None], S, np.eye(S.shape[-1])))
+    gains = np.swapaxes(chol_solve(L, CP), -1, -2)  # (K, n, m) = P C^T S^-1
+    return L, chol_logdet(L), gains, joseph_covariance(covs, gains, C, R), ok
+
+
+def _mean_part(means, Y, C, L, logdet, gains):
+    """The data part of :func:`_linear_kernel` for m > 1: (post means, log-likelihoods, squared Mahalanobis)."""
+    nu = Y - means @ C.T  # (K, m)
+    maha = np.einsum("ki,ki->k", nu, chol_solve(L, nu[..., None])[..., 0])
+    loglik = -0.5 * (maha + logdet + C.shape[0] * _LOG_2PI)
+    return means + np.einsum("kij,kj->ki", gains, nu), loglik, maha
 
 
 def _right(X: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -346,34 +389,33 @@ def _psd_roots(P: np.ndarray) -> np.ndarray:
         return psd_factor(P)
 
 
-def _scalar_kernel(means, covs, c, r, y):
-    """:func:`_linear_kernel` for a scalar sensor y = c^T x + n, n ~ N(0, r): elementwise, no batched solve."""
-    K, n = means.shape
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
-        s = CP @ c + r  # S_k
-        ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
-        s = np.where(ok, s, 1.0)
-        nu = y - means @ c
-        gains = CP / s[:, None]  # (K, n)
-        maha = nu * nu / s
-        loglik = -0.5 * (maha + np.log(s) + _LOG_2PI)
-        post_means = means + gains * nu[:, None]
-        # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
-        LP = _psd_roots(covs)
-        cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
-        AL = LP - gains[:, :, None] * cL[:, None, :]
-        post_covs = (AL[:, :, None, :] * AL[:, None, :, :]).sum(axis=-1)  # AL AL^T, elementwise for small n
-        if r > 0.0:
-            post_covs += r * gains[:, :, None] * gains[:, None, :]
-        post_covs = symmetric_part(post_covs)
-        if not np.isfinite(loglik.sum() + post_means.sum() + post_covs.sum()):  # O(1) test where all is finite
-            ok &= np.isfinite(loglik + post_means.sum(axis=-1) + post_covs.sum(axis=(-2, -1)))
-    if K and not ok.all():
-        post_means[~ok] = 0.0
-        post_covs[~ok] = 0.0
-        loglik[~ok] = 0.0
-    return post_means, post_covs, loglik, maha, ok
+def _scalar_covariance_part(covs, c, r):
+    """The data-free part of :func:`_linear_kernel` for a scalar sensor y = c^T x + n, n ~ N(0, r).
+
+    Returns (S_k, log S_k, gains (K, n), post covs, ok); elementwise, no batched solve.
+    """
+    K, n = covs.shape[:2]
+    CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
+    s = CP @ c + r  # S_k
+    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
+    s = np.where(ok, s, 1.0)
+    gains = CP / s[:, None]  # (K, n)
+    # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
+    LP = _psd_roots(covs)
+    cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
+    AL = LP - gains[:, :, None] * cL[:, None, :]
+    post_covs = (AL[:, :, None, :] * AL[:, None, :, :]).sum(axis=-1)  # AL AL^T, elementwise for small n
+    if r > 0.0:
+        post_covs += r * gains[:, :, None] * gains[:, None, :]
+    return s, np.log(s), gains, symmetric_part(post_covs), ok
+
+
+def _scalar_mean_part(means, y, c, s, log_s, gains):
+    """The data part for a scalar sensor: (post means, log-likelihoods, squared Mahalanobis)."""
+    nu = y - means @ c
+    maha = nu * nu / s
+    loglik = -0.5 * (maha + log_s + _LOG_2PI)
+    return means + gains * nu[:, None], loglik, maha
 
 
 def _retry(b: int, fn):
@@ -419,8 +461,8 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
     return _kalman_trials(prior.means, prior.covs, meas, Yv, measured)
 
 
-def _kalman_trials(means, covs, meas, Yv, measured) -> TrialsStep:
-    pm, pc, ll, _, ok = _linear_kernel(means, covs, meas.C, meas.R, Yv)
+def _kalman_trials(means, covs, meas, Yv, measured, cache: dict | None = None) -> TrialsStep:
+    pm, pc, ll, _, ok = _linear_kernel(means, covs, meas.C, meas.R, Yv, cache=cache)
     for b in np.flatnonzero(~ok & measured):
         step = _retry(int(b), lambda b=b: kalman_step(Gaussian._trusted(means[b], covs[b]), meas, Yv[b]))
         pm[b], pc[b], ll[b] = step.posterior.mean, step.posterior.cov, step.log_likelihood
@@ -469,10 +511,10 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
     return _gsf_trials(prior.weights, prior.means, prior.covs, meas, Yv, measured)
 
 
-def _gsf_trials(w, means, covs, meas, Yv, measured) -> TrialsStep:
+def _gsf_trials(w, means, covs, meas, Yv, measured, cache: dict | None = None) -> TrialsStep:
     B, M, n = means.shape
     pm, pc, ll, maha, ok = _linear_kernel(means.reshape(B * M, n), covs.reshape(B * M, n, n), meas.C, meas.R,
-                                          np.repeat(Yv, M, axis=0))
+                                          np.repeat(Yv, M, axis=0), period=M, cache=cache)
     pm, pc, ll = pm.reshape(B, M, n), pc.reshape(B, M, n, n), ll.reshape(B, M)
     trial_ok = ok.reshape(B, M).all(axis=1) & (maha.reshape(B, M).min(axis=1) < FAR_SIGMA**2)
     with np.errstate(divide="ignore"):
@@ -606,11 +648,13 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         W, CM, CC = np.empty((B, T, Mc)), np.empty((B, T, Mc, n)), np.empty((B, T, Mc, n, n))
     w = belief.weights if mix else None
     x, P = belief.means, belief.covs
+    cache = {}  # the last covariance part (constant sensor), reused while the covariances repeat
     for k in range(T):
         if not update_first:
             x, P = _predict_arrays(x, P, dynamics)
         Yk, meas_k = rows[k]
-        step = _gsf_trials(w, x, P, meas, Yk, meas_k) if mix else _kalman_trials(x, P, meas, Yk, meas_k)
+        step = (_gsf_trials(w, x, P, meas, Yk, meas_k, cache) if mix
+                else _kalman_trials(x, P, meas, Yk, meas_k, cache))
         post = step.posterior
         x, P = post.means, post.covs
         lls[:, k], measured[:, k] = step.log_likelihoods, meas_k

@@ -62,18 +62,21 @@ def _n_steps(duration: float, step: float) -> int:
 
 
 def _rhs(x1, x2):
-    return x2, -x1 - DAMPING * x2 - x1**3
+    # x1 * x1 * x1, not x1**3: NumPy evaluates an array to the power 3 by pow() per element, 8x slower over
+    # the RK4 loop of a 2000-particle cloud; the two differ by round-off (an ulp or two)
+    return x2, -x1 - DAMPING * x2 - x1 * x1 * x1
 
 
 def _rk4(x1, x2, h: float, n_steps: int):
     """``n_steps`` RK4 steps of size ``h`` on the components (floats, arrays or CasADi symbols alike)."""
+    half, sixth = 0.5 * h, h / 6.0
     for _ in range(n_steps):
         a1, a2 = _rhs(x1, x2)
-        b1, b2 = _rhs(x1 + 0.5 * h * a1, x2 + 0.5 * h * a2)
-        c1, c2 = _rhs(x1 + 0.5 * h * b1, x2 + 0.5 * h * b2)
+        b1, b2 = _rhs(x1 + half * a1, x2 + half * a2)
+        c1, c2 = _rhs(x1 + half * b1, x2 + half * b2)
         d1, d2 = _rhs(x1 + h * c1, x2 + h * c2)
-        x1 = x1 + (h / 6.0) * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
-        x2 = x2 + (h / 6.0) * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+        x1 = x1 + sixth * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        x2 = x2 + sixth * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
     return x1, x2
 
 

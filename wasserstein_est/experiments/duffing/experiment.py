@@ -56,6 +56,7 @@ from ...nonlinear import NonlinearMeasurement
 MEASUREMENTS = ("full", "position", "range", "cubic")
 LINEARIZATIONS = ("unscented", "first-order")
 NOISES = ("gaussian", "mixture")
+EM_INITS = ("belief", "kmeans")  #: EM starts of the mixture filters (predict_monte_carlo's init_params)
 DEFAULT_FILTERS = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf")
 
 
@@ -83,6 +84,7 @@ class DuffingConfig:
     pf_particles: int = 2000  #: particles of the particle filter
     rk4_step: float = DEFAULT_RK4_STEP  #: RK4 step of the propagation, seconds
     linearization: str = "unscented"  #: per-component linearization of a nonlinear sensor
+    em_init: str = "kmeans"  #: EM start of the Monte Carlo prediction: "kmeans" (scikit-learn's) or "belief" (warm)
     noise: str = "gaussian"  #: "gaussian": N(0, noise_var I); "mixture": outliers, see outlier_*
     outlier_prob: float = 0.1  #: mixture noise: weight of the outlier component
     outlier_var: float = 2.0  #: mixture noise: variance of the outlier component
@@ -125,6 +127,8 @@ class DuffingConfig:
             raise ValueError(f"x0 must be two finite numbers; got {self.x0!r}")
         if self.linearization not in LINEARIZATIONS:
             raise ValueError(f"linearization must be one of {', '.join(LINEARIZATIONS)}; got {self.linearization!r}")
+        if self.em_init not in EM_INITS:
+            raise ValueError(f"em_init must be one of {', '.join(EM_INITS)}; got {self.em_init!r}")
         if self.measure not in MEASUREMENTS:
             raise ValueError(f"measure must be one of {', '.join(MEASUREMENTS)}; got {self.measure!r}")
         if not self.filters:
@@ -280,7 +284,7 @@ def _run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
         score_rng = score_stream(config.seed, trial, name)
         flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
                           n_components=config.components, rho=config.rho, pf_particles=config.pf_particles,
-                          linearization=config.linearization, noise=config.noise_mixture(),
+                          linearization=config.linearization, em_init=config.em_init, noise=config.noise_mixture(),
                           noiseless=config.measurement(R=np.zeros((meas.dim_meas, meas.dim_meas))),
                           belief_components=config.components if reference else 0)
         tr = FilterTrace()

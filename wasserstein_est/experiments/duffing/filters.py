@@ -111,9 +111,9 @@ class MixtureCloudFilter:
     """
 
     def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented",
-                 noise=None, noiseless=None):
+                 noise=None, noiseless=None, em_init="kmeans"):
         self.name, self.meas, self.dynamics = name, meas, duffing_dynamics(dt, rk4_step)
-        self.n_particles, self.n_components = n_particles, n_components
+        self.n_particles, self.n_components, self.em_init = n_particles, n_components, em_init
         self.belief = None
         self.update_takes_rng = name in W2MAP_CLASSES
         if name in W2MAP_CLASSES:
@@ -136,7 +136,7 @@ class MixtureCloudFilter:
         t0 = time.perf_counter()
         try:
             prior = predict_monte_carlo(self.belief, self.dynamics, n_samples=self.n_particles,
-                                        n_components=self.n_components, rng=rng).mixture
+                                        n_components=self.n_components, rng=rng, init_params=self.em_init).mixture
         except SolverFailedError as exc:
             raise FilterFailure(str(exc)) from None
         try:
@@ -241,15 +241,16 @@ class UnscentedKalmanFilter:
 
 
 def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho, pf_particles,
-                linearization="unscented", noise=None, noiseless=None, belief_components=0):
+                linearization="unscented", em_init="kmeans", noise=None, noiseless=None, belief_components=0):
     """Build the filter called ``name`` (one of :data:`FILTER_NAMES`).
 
     ``noise`` is the measurement noise as a mixture (used by ``pf`` and
-    ``gsf_mix``); ``noiseless`` the sensor with zero noise covariance (``gsf_mix``).
+    ``gsf_mix``); ``noiseless`` the sensor with zero noise covariance (``gsf_mix``);
+    ``em_init`` the ``init_params`` of the mixture filters' Monte Carlo prediction.
     """
     if name in ("gsf", "ngsf", "ngsf_tr", "gsf_mix", *W2MAP_CLASSES):
         return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization,
-                                  noise, noiseless)
+                                  noise, noiseless, em_init)
     if name == "pf":
         return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise, belief_components)
     if name == "ukf":
