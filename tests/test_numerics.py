@@ -182,6 +182,23 @@ def test_gsf_weights_far_from_two_equally_likely_components():
         we.gsf_update(mix, meas, [1e160, 1e160])
 
 
+def test_gsf_update_batch_keeps_the_weights_of_far_measurements():
+    """The batch gives gsf_update's weights at every distance (it was [0.5, 0.5] at 1e10 sigma, not [0, 1])."""
+    mix = we.GaussianMixture([0.3, 0.7], [[0.0, 0.0], [1e-7, 0.0]], np.stack([I2, I2]))
+    meas = we.LinearMeasurement(I2, 0.1 * I2)
+    Y = np.array([[d, 0.0] for d in (1e2, 1e4, 1e6, 1e8, 1e10)])
+    # exact: log(w1 / w0) = log(7 / 3) + (x1 - x0) (2 y - x0 - x1) / (2 S), S = 1.1
+    exact = np.log(7 / 3) + 1e-7 * (2 * Y[:, 0] - 1e-7) / 2.2
+    for post, ref, log_ratio in zip(we.gsf_update_batch(mix, meas, Y), [we.gsf_update(mix, meas, y) for y in Y],
+                                    exact):
+        np.testing.assert_allclose(post.weights, ref.weights, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(post.weights[1], 1 / (1 + np.exp(-log_ratio)), rtol=1e-6)
+    P = np.array([[1.0, 0.5], [0.5, 1.0]])
+    two = we.GaussianMixture([0.3, 0.7], [[-1.0, 1.0], [1.0, -1.0]], np.stack([P, P]))
+    with pytest.raises(ValueError, match="y is beyond float64's reach"):
+        we.gsf_update_batch(two, we.LinearMeasurement(I2, P), [[0.0, 0.0], [1e150, 1e150]])
+
+
 def test_far_measurement_log_likelihood_matches_exact_rational():
     step = we.kalman_step(we.Gaussian([0.0, 0.0], I2), LM, [1e100])
     # log N(1e100; 0, 1.1) = -(1e200 / 1.1) / 2 - log(2 pi 1.1) / 2, the first term exact in rationals

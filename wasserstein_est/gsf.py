@@ -39,6 +39,11 @@ from .kalman import CovarianceForm, LinearUpdateBatch, check_linearization, line
 from .measurement import LinearMeasurement
 from .nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
+#: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
+#: distance) from every component is updated by :func:`gsf_step`, whose relative Mahalanobis distances
+#: keep the weights accurate there (the batched paths use plain distances, exact only nearer).
+FAR_SIGMA = 1e3
+
 
 @dataclass(frozen=True)
 class GSFStep:
@@ -194,6 +199,10 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
     ``Y`` may also be stacked columns (T, m, 1), or (T,) for a 1-D sensor.
     Gains and covariances are computed once and the T updates are vectorized;
     returns a list of T posterior mixtures (their covariance arrays are shared).
+    A measurement farther than :data:`FAR_SIGMA` standard deviations from every
+    component is updated by :func:`gsf_update` instead, whose relative
+    Mahalanobis distances keep the weights accurate there (or raise where
+    float64 cannot give them).
 
     Parameters
     ----------
@@ -217,10 +226,12 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
     _check_mixture_pair(prior_mixture, meas)
     Yv = as_measurement_batch(Y, meas.dim_meas)
     C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization, unscented_params)
-    _, covs, means, loglik = measurement_batch(prior_mixture.means, prior_mixture.covs, C, R, Yv, offsets=offsets,
-                                               residual=innovation_residual(meas))
+    _, covs, means, loglik, maha = measurement_batch(prior_mixture.means, prior_mixture.covs, C, R, Yv,
+                                                     offsets=offsets, residual=innovation_residual(meas))
     logw, _ = bayes_log_weights(prior_mixture.weights, loglik)
     w = np.exp(logw)
     w /= w.sum(axis=1, keepdims=True)
     covs = covs.copy()
-    return [GaussianMixture._trusted(w[t], means[t], covs) for t in range(Yv.shape[0])]
+    far = ~(maha.min(axis=1) < FAR_SIGMA**2)  # also NaN
+    return [gsf_update(prior_mixture, meas, Yv[t], linearization=linearization, unscented_params=unscented_params)
+            if far[t] else GaussianMixture._trusted(w[t], means[t], covs) for t in range(Yv.shape[0])]

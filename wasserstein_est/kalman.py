@@ -592,7 +592,8 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
 
     Returns
     -------
-    gains (M, n, m), post_covs (M, n, n), post_means (T, M, n), log_likelihoods (T, M)
+    gains (M, n, m), post_covs (M, n, n), post_means (T, M, n), log_likelihoods (T, M),
+    squared Mahalanobis distances (T, M)
     """
     S = innovation_covariance(covs, C, R)
     L = cholesky_or_raise(S, name, indexed=covs.shape[0] > 1)
@@ -608,7 +609,7 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
     m = C.shape[-2]
     loglik = -0.5 * (maha + chol_logdet(L)[None] + m * _LOG_2PI)
     post_means = means[None] + np.einsum("ijk,tik->tij", gains, nu)
-    return gains, post_covs, post_means, loglik
+    return gains, post_covs, post_means, loglik, maha
 
 
 def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unscented",
@@ -639,7 +640,7 @@ def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unsce
     _check_pair(prior, meas, allow_nonlinear=True)
     Yv = as_measurement_batch(Y, meas.dim_meas)
     C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization, unscented_params)
-    _, covs, means, _ = measurement_batch(prior.mean[None], prior.cov[None], C, R, Yv, offsets=offsets,
+    _, covs, means, _, _ = measurement_batch(prior.mean[None], prior.cov[None], C, R, Yv, offsets=offsets,
                                           name="innovation covariance C P C^T + R",
                                           residual=innovation_residual(meas))
     return [Gaussian._trusted(means[t, 0], covs[0]) for t in range(Yv.shape[0])]

@@ -19,7 +19,7 @@ formulas are those of the per-trial functions (the paper's eqs. (update),
 Guards.  A trial whose data leave the batched kernel's benign range (an
 innovation covariance that is not positive definite or needs rescaling, a
 result that is not finite, or -- for mixtures -- a measurement farther than
-:data:`FAR_SIGMA` standard deviations from every component, where the
+:data:`~wasserstein_est.gsf.FAR_SIGMA` standard deviations from every component, where the
 weights need :func:`~wasserstein_est.kalman.relative_mahalanobis`) is
 recomputed by the per-trial function, which returns its guarded result or
 raises its documented error, prefixed with ``trial b:``.  So the batched
@@ -38,16 +38,12 @@ import numpy as np
 from ._validation import check_array, check_covariance, check_weights, freeze
 from .distributions import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
 from .dynamics import LinearDynamics
-from .gsf import bayes_log_weights, gsf_step
+from .gsf import FAR_SIGMA, bayes_log_weights, gsf_step
 from .kalman import _FAST_RANGE, joseph_covariance, kalman_step
 from .linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
 from .prediction import predict
 
-#: A mixture trial whose measurement is farther than this many standard deviations (sqrt of the
-#: smallest squared Mahalanobis distance) from every component is updated by :func:`gsf_step`,
-#: whose relative Mahalanobis distances keep the weights accurate there.
-FAR_SIGMA = 1e3
 
 
 class GaussianTrials(_Frozen):
