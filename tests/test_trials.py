@@ -260,6 +260,27 @@ def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
     assert run.results[-1].innovation is not run.results[-2].innovation
 
 
+def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
+    """A model whose Riccati recursion ends on a 2-cycle in float64 (no fixed point) still reuses, bit for bit."""
+    from wasserstein_est import filtering
+
+    calls = []
+    real = filtering._fast_covariance_part
+    monkeypatch.setattr(filtering, "_fast_covariance_part", lambda *a: calls.append(1) or real(*a))
+    dyn = we.LinearDynamics([[0.396, -0.777], [1.384, -0.438]], np.diag([0.22, 0.34]))
+    meas = we.LinearMeasurement([[0.45, -0.1]], [[0.5]])
+    ys = np.random.default_rng(13).standard_normal((1000, 1))
+    g = we.Gaussian([0.0, 1.0], np.eye(2))
+    run = we.run_filter(g, dyn, meas, ys)
+    covs = np.stack([p.cov for p in run.priors])
+    assert not np.array_equal(covs[-1], covs[-2]) and np.array_equal(covs[-1], covs[-3])  # a 2-cycle, no fixed point
+    assert len(calls) < 200  # the transient and the cycle, not 1000
+    ref = _kernel_loop(g, dyn, meas, ys)
+    np.testing.assert_array_equal(run.means, [r[0] for r in ref])
+    np.testing.assert_array_equal(run.covs, [r[1] for r in ref])
+    np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
+
+
 def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
     """After the fixed point a measurement the kernel cannot take meets the general update's guard."""
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
@@ -281,6 +302,27 @@ def test_run_filter_fast_path_keeps_the_prediction_guard():
     with np.errstate(over="ignore"), pytest.raises(FloatingPointError, match="not finite"):
         we.run_filter(we.Gaussian([0.0, 0.0], np.eye(2)), huge, we.LinearMeasurement([[1.0, 0.0]], [[1.0]]),
                       np.ones((3, 1)))
+
+
+def test_kernels_tolerate_a_user_error_state_of_raise_and_name_what_overflows():
+    """np.seterr(all="raise") does not turn a harmless underflow into an error; overflow gets our message."""
+    tiny = we.Gaussian(np.zeros(2), 1e-200 * np.eye(2))
+    meas2 = we.LinearMeasurement(np.eye(2), 0.1 * np.eye(2))
+    with np.errstate(all="raise"):
+        np.testing.assert_allclose(we.kalman_update(tiny, meas2, np.ones(2)).mean, [1e-199, 1e-199], rtol=1e-12)
+        run = we.run_filter(tiny, we.LinearDynamics(np.eye(2), np.zeros((2, 2))), meas2, np.ones((5, 2)))
+        assert np.isfinite(run.log_likelihood)
+    with pytest.raises(FloatingPointError, match="the predicted belief overflows float64"):
+        we.run_filter_trials(we.GaussianTrials.repeat(we.Gaussian([0.0, 0.0], np.eye(2)), 3),
+                             we.LinearDynamics(1e30 * np.eye(2), 0.01 * np.eye(2)),
+                             we.LinearMeasurement([[1.0, 0.0]], [[0.1]]), np.ones((3, 60, 1)))
+    # three sensors on two states and exploding dynamics: S is numerically not positive definite; a ValueError
+    # naming it, from the per-trial update, not NumPy's LinAlgError
+    with pytest.raises(ValueError, match=r"trial 0: innovation covariance C P C\^T \+ R must be positive definite"):
+        we.run_filter_trials(we.GaussianTrials.repeat(we.Gaussian([0.0, 0.0], np.eye(2)), 4),
+                             we.LinearDynamics(1e30 * np.eye(2), 0.01 * np.eye(2)),
+                             we.LinearMeasurement([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], 0.1 * np.eye(3)),
+                             np.ones((4, 60, 3)))
 
 
 def test_run_filter_takes_stacked_trials():

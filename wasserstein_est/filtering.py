@@ -347,6 +347,11 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
                      tuple(results))
 
 
+#: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of
+#: :func:`run_filter` keeps for reuse: the transient (tens of steps) plus a floating-point cycle.
+_REUSE_LIMIT = 256
+
+
 def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
                        update_first: bool, *, covariance_form: str = "joseph", linearization: str = "unscented",
                        unscented_params: dict | None = None) -> FilterRun:
@@ -360,12 +365,14 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     errors or return their guarded results; so the outcome equals the
     general loop's (to round-off).
 
-    The covariance recursion does not depend on the data: once a predicted
-    covariance equals the previous one bit for bit (the Riccati recursion's
-    floating-point fixed point, reached after some tens of steps for a
-    detectable, stabilizable model), the covariance, gain and innovation
-    covariance of the previous step are reused and only the mean is updated;
-    the numbers are those of recomputing them, bit for bit.
+    The covariance recursion does not depend on the data.  The Riccati
+    recursion of a time-invariant model converges, and in floating point it
+    ends on a fixed point or a short cycle of covariances (tens of steps in;
+    cycles of 2 to ~100 were seen).  So each distinct posterior covariance's
+    prediction and each distinct prior covariance's covariance part (gain,
+    innovation and posterior covariances) are kept, by their bytes, up to
+    :data:`_REUSE_LIMIT` of each, and a repeat reuses them: only the mean is
+    updated, and the numbers are those of recomputing, bit for bit.
     """
     if any(r is not None for r in rows):  # the general loop checks these at its first update
         check_linearization(meas, linearization)
@@ -375,24 +382,21 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     FT = F.T
     T = len(rows)
     priors, posts, lls, results = [None] * T, [None] * T, [0.0] * T, [None] * T
-    # the last prediction (its input and output covariances) and the last kernel update's covariance part
-    pred_in = pred_out = part_in = part = None
+    predicted, parts = {}, {}  # covariance bytes -> predicted covariance / covariance part (None: declined)
     user_errstate = np.geterr()
 
     def step_predict(b: Gaussian) -> Gaussian:
         # not checked finite here: a non-finite prediction makes the kernel decline, and the step then
         # calls checked (the general prediction raises its own error); an unmeasured step checks too
-        nonlocal pred_in, pred_out
-        if b.cov is pred_in:
-            P = pred_out
-        else:
+        key = b.cov.tobytes()
+        P = predicted.get(key)
+        if P is None:
             P = F @ b.cov @ FT
             P += P.T
             P *= 0.5
             P += Q
-            if pred_out is not None and P.tobytes() == pred_out.tobytes():
-                P = pred_out  # the fixed point: the same object, so that the update reuses its part
-            pred_in, pred_out = b.cov, P
+            if len(predicted) < _REUSE_LIMIT:
+                predicted[key] = P
         return Gaussian._wrap(b.mean @ FT, P)
 
     def checked(prior: Gaussian, before: Gaussian) -> None:
@@ -401,7 +405,7 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
                 predict(before, dynamics)  # raises as the general loop does
 
     src = None  # the belief the current prior was predicted from (None: the validated initial belief)
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # the kernel declines on non-finite
+    with np.errstate(all="ignore"):  # the kernel declines on non-finite
         for k in range(T):
             if not update_first:
                 src, belief = belief, step_predict(belief)
@@ -415,8 +419,13 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
                     y = _fast_y(rows[k], meas)
                 except ValueError as exc:
                     raise ValueError(f"ys[{k}]: {exc}") from None
-                if prior.cov is not part_in:
-                    part_in, part = prior.cov, _fast_covariance_part(prior.cov, C, R, covariance_form)
+                key = prior.cov.tobytes()
+                if key in parts:
+                    part = parts[key]
+                else:
+                    part = _fast_covariance_part(prior.cov, C, R, covariance_form)
+                    if len(parts) < _REUSE_LIMIT:
+                        parts[key] = part
                 moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)
                 if moved is None:  # outside the kernel's range: the guarded general update
                     if src is not None:

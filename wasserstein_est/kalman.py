@@ -224,11 +224,12 @@ def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
     Returns ``(post_mean, post_cov, gain, innovation, S, log_likelihood)``
     when the data are benign, else ``None`` (the caller then runs
     :func:`linear_update_batch`, whose guards decide).  The formulas are
-    those of :func:`linear_update_batch` with ``M = 1``: the nearest component is the
-    only one, so the relative Mahalanobis distance is zero and the weights' reach test is void.
+    those of :func:`linear_update_batch` with ``M = 1`` (equal to round-off): the nearest
+    component is the only one, so the relative Mahalanobis distance is zero and the weights'
+    reach test is void.
     It is :func:`_fast_covariance_part` followed by :func:`_fast_mean_part`.
     """
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+    with np.errstate(all="ignore"):
         part = _fast_covariance_part(cov, C, R, covariance_form)
         moved = None if part is None else _fast_mean_part(mean, y, C, part)
     if moved is None:
@@ -242,9 +243,9 @@ class _CovariancePart(NamedTuple):
 
     The Kalman covariance recursion does not see the data, so a run whose
     prior covariance repeats bit for bit (a time-invariant model whose Riccati
-    recursion has reached its floating-point fixed point) may reuse this part
-    and compute only :func:`_fast_mean_part`: the numbers are those of a
-    recomputation, bit for bit.
+    recursion has reached its floating-point fixed point or cycle) may reuse
+    this part and compute only :func:`_fast_mean_part`: the numbers are those
+    of a recomputation, bit for bit.
     """
 
     post_cov: np.ndarray  #: the posterior covariance (n, n), read-only
@@ -258,8 +259,8 @@ class _CovariancePart(NamedTuple):
 def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
-    Call under ``np.errstate`` ignoring overflow, invalid and divide (a
-    non-finite intermediate makes it decline).
+    Call under ``np.errstate(all="ignore")`` (a non-finite intermediate
+    makes it decline; an underflow to zero is harmless).
     """
     if C.shape[0] == 1 and covariance_form == "joseph":
         return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
@@ -273,7 +274,7 @@ def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | 
     if info != 0:
         return None
     X, info = dpotrs(L, CP, lower=1)
-    gain = X.T  # (n, m) = P C^T S^-1
+    gain = freeze(X).T  # (n, m) = P C^T S^-1, a view of a read-only base
     if covariance_form == "joseph":
         # Gram form F F^T, F = [(I - K C) L_P, K L_R], as joseph_covariance: PSD to round-off of the result
         LP, info_p = dpotrf(cov, lower=1, clean=1)
@@ -291,7 +292,7 @@ def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | 
     if covariance_form == "standard":
         _check_standard_form(post_cov[None])
     log_norm = 2.0 * float(np.log(L.diagonal()).sum()) + C.shape[0] * _LOG_2PI
-    return _CovariancePart(freeze(post_cov), freeze(gain), freeze(S), L, log_norm)
+    return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
 
 
 def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
@@ -312,7 +313,7 @@ def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
     if not math.isfinite(np.vdot(F, F)):
         return None
     post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
-    return _CovariancePart(freeze(post_cov), freeze(k[:, None]), freeze(np.array([[s]])), None,
+    return _CovariancePart(freeze(post_cov), freeze(k)[:, None], freeze(np.array([[s]])), None,
                            math.log(s) + _LOG_2PI)
 
 
@@ -328,9 +329,9 @@ def _fast_mean_part(mean, y, C, part: _CovariancePart):
         nu = y[0] - mean @ C[0]
         post_mean = mean + part.gain[:, 0] * nu
         loglik = -0.5 * (nu * nu / part.S[0, 0] + part.log_norm)
-        nu = np.array([nu])
+        nu = freeze(np.array([nu]))
     else:
-        nu = y - C @ mean
+        nu = freeze(y - C @ mean)
         z, _ = dpotrs(part.chol, nu, lower=1)
         post_mean = mean + part.gain @ nu
         loglik = -0.5 * (nu @ z + part.log_norm)
@@ -353,7 +354,7 @@ def _check_standard_form(post_covs: np.ndarray) -> None:
 
 @dataclass(frozen=True)
 class KalmanStep:
-    """The result of a Kalman update with its intermediate quantities."""
+    """The result of a Kalman update with its intermediate quantities (arrays read-only)."""
 
     posterior: Gaussian  #: the posterior N(x^+, P^+)
     gain: np.ndarray  #: Kalman gain K (n, m), the paper's H*
@@ -457,7 +458,8 @@ def _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscen
         residual=innovation_residual(meas),
     )
     post = Gaussian._trusted(b.means[0], b.covs[0])
-    return KalmanStep(post, b.gains[0], b.innovations[0], b.innovation_covs[0], float(b.log_likelihoods[0]))
+    gain, nu, S = (freeze(np.array(a[0])) for a in (b.gains, b.innovations, b.innovation_covs))  # own bases
+    return KalmanStep(post, gain, nu, S, float(b.log_likelihoods[0]))
 
 
 def kalman_update(

@@ -82,9 +82,10 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
         scikit-learn's ``GaussianMixture`` options, with its defaults.
     init_mixture : GaussianMixture, optional
         EM's starting point (scikit-learn's ``weights_init``, ``means_init``
-        and ``precisions_init``; ``init_params`` is then not used).  It
-        must have ``n_components`` components of dimension n and positive
-        definite covariances.
+        and ``precisions_init``; ``init_params`` is then not used, and
+        ``n_init`` > 1 repeats the same start).  It must have
+        ``n_components`` components of dimension n and positive definite
+        covariances.
 
     Returns
     -------
@@ -153,7 +154,16 @@ def _flow(dynamics, u):
 
 
 def _like(belief, means: np.ndarray, covs: np.ndarray):
-    """A belief of the same type as ``belief`` (weights unchanged) from component stacks."""
+    """A belief of the same type as ``belief`` (weights unchanged) from component stacks.
+
+    Raises
+    ------
+    FloatingPointError
+        If the predicted means or covariances overflowed float64.
+    """
+    if not (np.isfinite(means).all() and np.isfinite(covs).all()):
+        raise FloatingPointError("the predicted belief overflows float64 (its mean or covariance is not finite): "
+                                 "the dynamics grow the belief beyond ~1e308")
     if isinstance(belief, Gaussian):
         return Gaussian._trusted(means[0], covs[0])
     return GaussianMixture._trusted(belief.weights, means, covs)
@@ -304,6 +314,8 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
         method or options given to a method that takes none, a Jacobian that
         is unavailable or not finite, or an unscented covariance that is not
         PSD (a negative sigma-point weight).
+    FloatingPointError
+        If the predicted belief overflows float64.
 
     Examples
     --------
@@ -337,12 +349,16 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
                              "unscented or monte-carlo")
         F = dynamics.F
         b = dynamics.offset(u)
-        new_means = means @ F.T if b is None else means @ F.T + b
-        return _like(belief, new_means, symmetric_part(F @ covs @ F.T + Q))
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by _like
+            new_means = means @ F.T if b is None else means @ F.T + b
+            new_covs = symmetric_part(F @ covs @ F.T + Q)
+        return _like(belief, new_means, new_covs)
     flow = _flow(dynamics, u)
     if method == "first-order":
         J = dynamics.jacobian(means)
-        return _like(belief, flow(means), symmetric_part(J @ covs @ np.swapaxes(J, -1, -2) + Q))
+        with np.errstate(over="ignore", invalid="ignore"):
+            new_covs = symmetric_part(J @ covs @ np.swapaxes(J, -1, -2) + Q)
+        return _like(belief, flow(means), new_covs)
     opts = unscented_params or {}
     out = [unscented_transform(flow, mu, P, **opts) for mu, P in zip(means, covs)]
     new_covs = symmetric_part(np.stack([P for _, P in out]) + Q)

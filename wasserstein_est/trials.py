@@ -293,11 +293,13 @@ def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = N
     The covariance part (gains, innovation and posterior covariances) does not see the data.
     When the covariances repeat with ``period`` bit for bit (trials started from one prior
     covariance, :meth:`GaussianTrials.repeat`: the K = B x period covariances are B copies
-    of ``period`` ones at every step) it is computed for one period and repeated: the
-    numbers are those of computing it K times.  Likewise a ``cache`` dict (one per run, same
-    sensor) keeps the last covariance part with its covariances: once the stack repeats bit
-    for bit from one step to the next (the Riccati recursion's floating-point fixed point)
-    the part is reused.
+    of ``period`` ones at every step) it is computed for one period and repeated.  The
+    numbers equal those of computing it K times to round-off, not bit for bit: NumPy's
+    and BLAS's products on a stack of one may round differently from a stack of K (so a
+    trial's last bits can depend on whether the other trials share its covariance).  A
+    ``cache`` dict (one per run, same sensor) keeps the last covariance part with its
+    covariances: once the stack repeats bit for bit from one step to the next (the
+    Riccati recursion's floating-point fixed point) the part is reused, bit for bit.
     """
     K = means.shape[0]
     bits = np.ascontiguousarray(covs).view(np.uint64)
@@ -306,7 +308,7 @@ def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = N
     else:
         shared = K > period and _repeats(bits, period)
         part_covs = covs[:period] if shared else covs
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        with np.errstate(all="ignore"):
             if C.shape[0] == 1:
                 part = _scalar_covariance_part(part_covs, C[0], float(R[0, 0]))
             else:
@@ -315,7 +317,7 @@ def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = N
             part = tuple(np.tile(a, (K // period,) + (1,) * (a.ndim - 1)) for a in part)
         if cache is not None:
             cache["bits"], cache["part"] = bits.copy(), part
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+    with np.errstate(all="ignore"):
         if C.shape[0] == 1:
             post_means, loglik, maha = _scalar_mean_part(means, Y[:, 0], C[0], *part[:3])
         else:
@@ -350,9 +352,12 @@ def _covariance_part(covs, C, R):
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:  # find the failing components; the per-trial function names the error
-        eig = np.linalg.eigvalsh(S)[..., 0]
-        ok &= eig > 0
-        L = np.linalg.cholesky(np.where(ok[:, None, None], S, np.eye(S.shape[-1])))
+        L = np.empty_like(S)
+        for k in range(S.shape[0]):  # one by one: an eigenvalue test can pass where Cholesky fails
+            try:
+                L[k] = np.linalg.cholesky(S[k])
+            except np.linalg.LinAlgError:
+                ok[k], L[k] = False, np.eye(S.shape[-1])
     gains = np.swapaxes(chol_solve(L, CP), -1, -2)  # (K, n, m) = P C^T S^-1
     return L, chol_logdet(L), gains, joseph_covariance(covs, gains, C, R), ok
 
