@@ -53,6 +53,18 @@ def main(rounds: int = 7) -> None:
             kf.predict()
             kf.update(ys[k])
 
+    # a model whose covariance recursion ends on a floating-point 2-cycle, not a fixed point
+    dyn_c, meas_c = we.LinearDynamics([[0.396, -0.777], [1.384, -0.438]], np.diag([0.22, 0.34])), \
+        we.LinearMeasurement([[0.45, -0.1]], [[0.5]])
+    kfc = KalmanFilter(dim_x=2, dim_z=1)
+    kfc.F, kfc.Q, kfc.H, kfc.R = dyn_c.F, dyn_c.Q, meas_c.C, meas_c.R
+
+    def fp_cycle():
+        kfc.x, kfc.P = x0, P0
+        for k in range(T):
+            kfc.predict()
+            kfc.update(ys[k])
+
     M = 10
     rng = np.random.default_rng(1)
     mix = we.GaussianMixture(rng.dirichlet(np.ones(M)), rng.standard_normal((M, 2)),
@@ -71,6 +83,8 @@ def main(rounds: int = 7) -> None:
         "run_filter (per step)": (lambda: we.run_filter(g, dyn, meas, ys), T),
         "FilterPy predict+update (per step)": (fp_run, T),
         # the first 50 steps: the covariance has not reached its fixed point, every step computes it
+        "run_filter cycle (per step)": (lambda: we.run_filter(g, dyn_c, meas_c, ys), T),
+        "FilterPy cycle (per step)": (fp_cycle, T),
         "run_filter 50 steps (per step)": (lambda: we.run_filter(g, dyn, meas, ys[:50]), 50),
         "FilterPy 50 steps (per step)": (lambda: fp_run(50), 50),
         "kalman_update": (lambda: we.kalman_update(g, meas, y), 1),
@@ -87,6 +101,7 @@ def main(rounds: int = 7) -> None:
     ratio = {  # per-round ratios, then their median (robust to the load of a shared machine)
         a: float(np.median(np.array(times[a]) / np.array(times[b])))
         for a, b in [("run_filter (per step)", "FilterPy predict+update (per step)"),
+                     ("run_filter cycle (per step)", "FilterPy cycle (per step)"),
                      ("run_filter 50 steps (per step)", "FilterPy 50 steps (per step)"),
                      ("kalman_update", "FilterPy update"), ("gsf_update M=10", "FilterPy update loop M=10")]
     }
@@ -96,6 +111,9 @@ def main(rounds: int = 7) -> None:
         ["case", "ours (us)", "FilterPy (us)", "ratio ours / FilterPy", "target"],
         [["run_filter, Kalman, 1000 steps, per step", f"{med['run_filter (per step)']:.1f}",
           f"{med['FilterPy predict+update (per step)']:.1f}", f"{ratio['run_filter (per step)']:.2f}", "<= 1"],
+         ["run_filter, 1000 steps of a model whose covariance ends on a 2-cycle, per step",
+          f"{med['run_filter cycle (per step)']:.1f}", f"{med['FilterPy cycle (per step)']:.1f}",
+          f"{ratio['run_filter cycle (per step)']:.2f}", "<= 1"],
          ["run_filter, first 50 steps (covariance not yet converged), per step",
           f"{med['run_filter 50 steps (per step)']:.1f}", f"{med['FilterPy 50 steps (per step)']:.1f}",
           f"{ratio['run_filter 50 steps (per step)']:.2f}", "(no target)"],

@@ -405,10 +405,23 @@ def _scalar_covariance_part(covs, c, r):
     LP = _psd_roots(covs)
     cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
     AL = LP - gains[:, :, None] * cL[:, None, :]
-    post_covs = (AL[:, :, None, :] * AL[:, None, :, :]).sum(axis=-1)  # AL AL^T, elementwise for small n
+    post_covs = _gram(AL)
     if r > 0.0:
         post_covs += r * gains[:, :, None] * gains[:, None, :]
     return s, np.log(s), gains, symmetric_part(post_covs), ok
+
+
+def _gram(A: np.ndarray) -> np.ndarray:
+    """A_k A_k^T for a stack (K, n, q): a sum of q outer products of columns for small q (a stack of
+    tiny matrix products costs ~0.1 us per matrix in NumPy, the q elementwise passes much less), exactly
+    symmetric either way."""
+    q = A.shape[-1]
+    if q > 8:
+        return A @ np.swapaxes(A, -1, -2)
+    G = A[:, :, None, 0] * A[:, None, :, 0]
+    for j in range(1, q):
+        G += A[:, :, None, j] * A[:, None, :, j]
+    return G
 
 
 def _scalar_mean_part(means, y, c, s, log_s, gains):
