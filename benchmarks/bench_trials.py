@@ -25,13 +25,11 @@ from _timing import machine_line, print_table  # noqa: E402
 import wasserstein_est as we  # noqa: E402
 
 
-def _median_time(fn, repeats: int) -> float:
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return float(np.median(out))
+def _seconds(fn) -> float:
+    """Wall time of one call (the rounds, interleaved, give the median)."""
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -79,8 +77,8 @@ def main() -> None:
     per = {name: ([], []) for name in cases}
     for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
         for name, (batched, loop) in cases.items():
-            per[name][0].append(_median_time(batched, 1) / (B * T))
-            per[name][1].append(_median_time(loop, 1) / (sub * T))
+            per[name][0].append(_seconds(batched) / (B * T))
+            per[name][1].append(_seconds(loop) / (sub * T))
     (t_batch, t_fp), (t_dbatch, t_dfp), (t_gbatch, t_gloop) = ((float(np.median(a)), float(np.median(b)))
                                                                for a, b in per.values())
     ratio = {name: float(np.median(np.divide(b, a))) for name, (a, b) in per.items()}

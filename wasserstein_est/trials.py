@@ -45,7 +45,6 @@ from .measurement import LinearMeasurement
 from .prediction import predict
 
 
-
 class GaussianTrials(_Frozen):
     r"""B Gaussians :math:`\mathcal N(x_b, P_b)`, one per trial (arrays read-only copies).
 
