@@ -71,7 +71,7 @@ def main(argv=None) -> int:
 
     from wasserstein_est.errors import SolverFailedError
     from wasserstein_est.programs.wdr_sdp import _wdr_program, solve_wdr_sdp
-    from wasserstein_est.robust.frank_wolfe import wdr_frank_wolfe
+    from wasserstein_est.updates.robust.frank_wolfe import wdr_frank_wolfe
 
     print(machine_line())
     print(f"load average before: {os.getloadavg()}")

@@ -18,6 +18,9 @@ THEMES = {
     "w2map": ("Map-level W2 estimator", "The paper's objective over the true error, "
               "E||x - T(y)||^2, fitted over a class of maps from joint samples."),
     "robust": ("Robust filtering", "Estimators that hedge against model error over a W2 ball."),
+    "ensemble": ("Ensemble and optimal-transport filters", "Ensembles, the EnKF, the particle filter and the "
+                 "ensemble transform particle filter (the analysis pushed through the optimal coupling), with "
+                 "the Lorenz benchmarks' models."),
     "problems": ("Problem suite", "Measurement-update instances read from JSON files."),
     "experiments": ("Experiments", "Campaigns and their reports."),
     "errors": ("Errors and warnings", "What the toolkit raises or warns with."),
@@ -93,6 +96,16 @@ API_THEMES = {
     "wdr_frank_wolfe_batch": "robust",
     "wdr_update": "robust",
     "worst_case_mse_sdp": "robust",
+    "Ensemble": "ensemble",
+    "EnsembleStep": "ensemble",
+    "enkf_update": "ensemble",
+    "pf_update": "ensemble",
+    "etpf_update": "ensemble",
+    "hybrid_etpf_update": "ensemble",
+    "Localization": "ensemble",
+    "gaspari_cohn": "ensemble",
+    "lorenz63_dynamics": "ensemble",
+    "lorenz96_dynamics": "ensemble",
     "Problem": "problems",
     "load_problem": "problems",
     "load_suite": "problems",

@@ -7,7 +7,7 @@ at every step, :math:`A_t = A + \\Delta_t` (Shafieezadeh-Abadeh et al., NeurIPS 
 Fig. 4, the "large time-varying" setting of Sayed's system).  The Wasserstein filter
 replaces the Kalman update by the minimax estimator over all Gaussians within W2
 distance :math:`\\rho` of the nominal joint distribution of state and measurement
-(:func:`~wasserstein_est.robust.update.wdr_update`, Frank-Wolfe); the KL filter
+(:func:`~wasserstein_est.updates.robust.update.wdr_update`, Frank-Wolfe); the KL filter
 (Levy and Nikoukhah) inflates the predicted covariance to a KL ball of radius
 :math:`c`.  This story is a small version of the paper's experiment (T = 200 steps,
 12 trials instead of 1000 and 500), run with the functions of

@@ -13,7 +13,7 @@ from sklearn.mixture import GaussianMixture as SkGMM
 
 import wasserstein_est as we
 from wasserstein_est.experiments.duffing.dynamics import propagate
-from wasserstein_est.problems import Problem
+from wasserstein_est.suite.problems import Problem
 
 HERE = Path(__file__).parent
 KALMAN_REF = "closed form: the Kalman gain, eqs. (H), (G), evaluated in NumPy (kalman_gains)"

@@ -22,7 +22,7 @@ from stonesoup.types.prediction import GaussianStatePrediction
 from stonesoup.updater.kalman import ExtendedKalmanUpdater, UnscentedKalmanUpdater
 
 import wasserstein_est as we
-from wasserstein_est.nonlinear import NonlinearMeasurement
+from wasserstein_est.models.nonlinear import NonlinearMeasurement
 
 T0 = datetime.datetime(2024, 1, 1)
 R = np.diag([np.radians(0.5) ** 2, 5.0**2])  # 0.5 degree bearing, 5 m range
@@ -210,7 +210,7 @@ def test_unscented_transform_with_angle_mean_and_residual_equals_filterpy():
     from filterpy.kalman import MerweScaledSigmaPoints
     from filterpy.kalman import unscented_transform as fp_unscented_transform
 
-    from wasserstein_est.unscented import unscented_transform
+    from wasserstein_est.models.unscented import unscented_transform
 
     meas = NonlinearMeasurement(bearing_range, R, 4, angles=[0])
     prior = _prior(-20.0, 40.0)

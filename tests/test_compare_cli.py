@@ -13,7 +13,7 @@ import wasserstein_est as we
 from wasserstein_est.cli import main
 from wasserstein_est.programs import compare as cmp
 from wasserstein_est.programs.compare import CANDIDATE_CVXPY_SOLVERS, COLUMNS, compare, format_table
-from wasserstein_est.problems import load_suite, problem_from_dict
+from wasserstein_est.suite.problems import load_suite, problem_from_dict
 
 SUITE = {p.name: p for p in load_suite()}
 

@@ -18,7 +18,7 @@ from wasserstein_est.cli import main
 from wasserstein_est.experiments.duffing.dynamics import duffing_rhs, propagate
 from wasserstein_est.experiments.duffing.experiment import DuffingConfig, run_trial, step_metrics
 from wasserstein_est.experiments.duffing.report import FIGURES, summarize
-from wasserstein_est.unscented import unscented_transform
+from wasserstein_est.models.unscented import unscented_transform
 
 SMALL = dict(steps=3, particles=300, components=3, pf_particles=300)
 
@@ -99,8 +99,7 @@ def test_trial_is_deterministic_and_independent_of_filter_subset():
 
 def test_em_init_changes_only_the_mixture_filters_prediction(monkeypatch):
     """--em-init belief reaches predict_monte_carlo of the mixture filters; PF and UKF are untouched."""
-    from wasserstein_est import prediction
-
+    from wasserstein_est.filtering import prediction
     inits = []
     real = prediction.predict_monte_carlo
     monkeypatch.setattr("wasserstein_est.experiments.duffing.filters.predict_monte_carlo",
@@ -188,7 +187,7 @@ def test_resume_after_interruption_recomputes_nothing_and_loses_nothing(tmp_path
 
 
 def test_failing_filter_is_recorded_and_the_campaign_goes_on(tmp_path, monkeypatch):
-    from wasserstein_est import prediction
+    from wasserstein_est.filtering import prediction
     from wasserstein_est.errors import SolverFailedError
 
     real = prediction.fit_mixture

@@ -9,10 +9,10 @@ from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalma
 from scipy.integrate import solve_ivp
 
 from wasserstein_est import Gaussian, GaussianMixture
-from wasserstein_est.dynamics import LinearDynamics, NonlinearDynamics
+from wasserstein_est.models.dynamics import LinearDynamics, NonlinearDynamics
 from wasserstein_est.errors import SolverFailedError
 from wasserstein_est.experiments.duffing.dynamics import duffing_dynamics, duffing_rhs
-from wasserstein_est.prediction import fit_mixture, predict, predict_monte_carlo
+from wasserstein_est.filtering.prediction import fit_mixture, predict, predict_monte_carlo
 
 
 def _spd(rng, n, scale=1.0):
@@ -174,7 +174,7 @@ def test_belief_warm_start_is_the_per_component_prediction_and_keeps_the_draws()
     """init_params="belief": EM starts at each component's propagated sample moments (same draws as kmeans)."""
     from sklearn.mixture._gaussian_mixture import _estimate_gaussian_parameters
 
-    from wasserstein_est.prediction import _labelled_start
+    from wasserstein_est.filtering.prediction import _labelled_start
 
     rng = np.random.default_rng(7)
     covs = np.stack([_spd(rng, 2, 0.05) for _ in range(3)])
@@ -210,7 +210,7 @@ def test_belief_warm_start_is_the_per_component_prediction_and_keeps_the_draws()
 
 def test_belief_warm_start_survives_empty_components():
     """A component with no (or too few) samples starts at the cloud's moments with weight 1 / (N + M)."""
-    from wasserstein_est.prediction import _labelled_start
+    from wasserstein_est.filtering.prediction import _labelled_start
 
     mix = GaussianMixture([0.5, 0.5 - 1e-300, 1e-300], [[0.0, 0.0], [3.0, 0.0], [9.0, 9.0]],
                           np.repeat(0.1 * np.eye(2)[None], 3, 0))

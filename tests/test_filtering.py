@@ -6,12 +6,12 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import norm
 
 from wasserstein_est import Gaussian, GaussianMixture, LinearMeasurement
-from wasserstein_est.dynamics import LinearDynamics
+from wasserstein_est.models.dynamics import LinearDynamics
 from wasserstein_est.experiments.duffing.dynamics import duffing_dynamics
 from wasserstein_est.experiments.duffing.experiment import DuffingConfig, run_trial, simulate_truth, trial_streams
 from wasserstein_est.experiments.duffing.filters import FILTER_NAMES
-from wasserstein_est.filtering import UPDATES, FilterRun, run_filter
-from wasserstein_est.gsf import gsf_update
+from wasserstein_est.filtering.loop import UPDATES, FilterRun, run_filter
+from wasserstein_est.updates.gsf import gsf_update
 
 
 def _cv_model(dt=0.1, q=0.5, r=0.25):

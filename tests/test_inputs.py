@@ -10,7 +10,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 import wasserstein_est as we
-from wasserstein_est.nonlinear import NonlinearMeasurement
+from wasserstein_est.models.nonlinear import NonlinearMeasurement
 from wasserstein_est.programs.linear_map import solve_gsf_bound, solve_kalman_w2
 from wasserstein_est.programs.ngsf import ngsf_update
 

@@ -7,9 +7,9 @@ from scipy.special import logsumexp
 from scipy.stats import norm
 
 import wasserstein_est as we
-from wasserstein_est.mixture_noise import mixture_noise_update
+from wasserstein_est.updates.mixture_noise import mixture_noise_update
 from wasserstein_est.programs.mixture_w2 import w2_mixture
-from wasserstein_est.reduction import reduce_mixture
+from wasserstein_est.updates.reduction import reduce_mixture
 from strategies import random_mixture_arrays
 
 NOISE_1D = we.GaussianMixture([0.9, 0.1], [[0.0], [0.5]], [[[0.1]], [[2.0]]])
@@ -130,7 +130,7 @@ def test_mixture_noise_and_reduction_validation():
 
 
 def test_reduction_keeps_its_result_when_the_cost_lp_fails(monkeypatch):
-    from wasserstein_est import reduction
+    from wasserstein_est.updates import reduction
     from wasserstein_est.errors import SolverFailedError
 
     def failing(a, b):

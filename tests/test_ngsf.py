@@ -8,7 +8,7 @@ import wasserstein_est as we
 from wasserstein_est.programs import ngsf
 from wasserstein_est.errors import NGSFFallbackWarning
 from wasserstein_est.programs.ngsf import get_ngsf_solver, ngsf_analytic_optimum, ngsf_update
-from wasserstein_est.problems import load_suite
+from wasserstein_est.suite.problems import load_suite
 from strategies import random_mixture_arrays
 
 SUITE = load_suite()

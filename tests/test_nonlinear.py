@@ -6,7 +6,7 @@ import pytest
 import wasserstein_est as we
 from wasserstein_est.programs.linear_map import solve_gsf_bound
 from wasserstein_est.programs.ngsf import ngsf_update
-from wasserstein_est.nonlinear import NonlinearMeasurement, linearize
+from wasserstein_est.models.nonlinear import NonlinearMeasurement, linearize
 from strategies import random_mixture_arrays
 
 RANGE = lambda x: np.sqrt(x[0] ** 2 + x[1] ** 2)  # noqa: E731

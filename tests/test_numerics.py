@@ -18,7 +18,7 @@ import wasserstein_est as we
 from wasserstein_est._validation import check_covariance
 from wasserstein_est.programs import ngsf as ngsf_mod
 from wasserstein_est.programs.mixture_w2 import LP_MAX_PAIRS, w2_mixture
-from wasserstein_est.reduction import reduce_mixture
+from wasserstein_est.updates.reduction import reduce_mixture
 
 I2 = np.eye(2)
 LM = we.LinearMeasurement([[1.0, 0.0]], [[0.1]])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wasserstein_est.errors import ProblemFileError
-from wasserstein_est.problems import load_problem, load_suite
+from wasserstein_est.suite.problems import load_problem, load_suite
 
 SUITE = {p.name: p for p in load_suite()}
 REPO_PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
@@ -146,8 +146,7 @@ def test_suite_level_defects(tmp_path, good):
 
 
 def test_missing_installed_suite_says_what_to_do(monkeypatch):
-    from wasserstein_est import problems
-
+    from wasserstein_est.suite import problems
     monkeypatch.setattr(problems, "SUITE_PACKAGE", "wasserstein_est.no_such_suite")
     monkeypatch.setattr(problems, "_SOURCE_SUITE", REPO_PROBLEMS)
     assert problems.installed_suite() == REPO_PROBLEMS  # not installed, imported from a checkout
@@ -157,7 +156,7 @@ def test_missing_installed_suite_says_what_to_do(monkeypatch):
 
 
 def test_installed_suite_is_found_from_another_cwd_and_equals_the_repository_files(monkeypatch, tmp_path):
-    from wasserstein_est.problems import installed_suite
+    from wasserstein_est.suite.problems import installed_suite
 
     monkeypatch.chdir(tmp_path)
     suite = installed_suite()
@@ -173,7 +172,7 @@ def test_the_installed_distribution_ships_the_repository_files_byte_for_byte():
     # an editable install ships none and reads problems/ itself.
     from importlib import metadata
 
-    from wasserstein_est.problems import installed_suite
+    from wasserstein_est.suite.problems import installed_suite
 
     shipped = [f for f in metadata.files("wasserstein_est") or []
                if f.parts[:2] == ("wasserstein_est", "problem_suite") and f.name.endswith(".json")]

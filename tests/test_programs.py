@@ -14,7 +14,7 @@ from wasserstein_est.programs.linear_map import (
     solve_gsf_bound,
     solve_kalman_w2,
 )
-from wasserstein_est.problems import load_suite
+from wasserstein_est.suite.problems import load_suite
 from strategies import random_spd
 
 SUITE = load_suite()

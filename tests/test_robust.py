@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import wasserstein_est as we
-from wasserstein_est.robust.frank_wolfe import linear_oracle, wdr_frank_wolfe
-from wasserstein_est.robust.update import kl_inflation, kl_robust_update, nominal_joint, wdr_update
+from wasserstein_est.updates.robust.frank_wolfe import linear_oracle, wdr_frank_wolfe
+from wasserstein_est.updates.robust.update import kl_inflation, kl_robust_update, nominal_joint, wdr_update
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -343,7 +343,7 @@ def test_experiment_trial_is_seed_deterministic_and_block_independent():
 
 
 def test_batch_frank_wolfe_equals_single_problem_solver():
-    from wasserstein_est.robust.frank_wolfe import wdr_frank_wolfe_batch
+    from wasserstein_est.updates.robust.frank_wolfe import wdr_frank_wolfe_batch
 
     insts = [paper_instance(6, s) for s in range(4)]
     rhos = np.array([0.5, 0.0, 1.0, 2.0])
@@ -361,7 +361,7 @@ def test_batch_frank_wolfe_equals_single_problem_solver():
 
 
 def test_kl_inflation_batch_equals_single():
-    from wasserstein_est.robust.update import kl_inflation_batch
+    from wasserstein_est.updates.robust.update import kl_inflation_batch
 
     P = np.stack([np.array([[2.0, 0.4], [0.4, 0.5]]), np.diag([1.0, 3.0]), np.eye(2)])
     c = np.array([1e-4, 0.3, 0.0])

@@ -2,7 +2,7 @@
 
 The experiment's filters (experiments/robust/experiment.py: ``run_wkf``, ``run_kl``) are written
 out by hand (their own prediction and the authors' predictor convention); ``run_filter`` composes
-:func:`~wasserstein_est.prediction.predict` with the registered update.  Same system, same seed.
+:func:`~wasserstein_est.filtering.prediction.predict` with the registered update.  Same system, same seed.
 """
 
 import numpy as np
@@ -12,7 +12,7 @@ import wasserstein_est as we
 from wasserstein_est.experiments.robust.experiment import (
     A_NOMINAL, C_NOMINAL, Q_NOMINAL, R_NOMINAL, run_kf, run_kl, run_wkf, simulate,
 )
-from wasserstein_est.filtering import UPDATES
+from wasserstein_est.filtering.loop import UPDATES
 
 T = 40
 
@@ -29,7 +29,7 @@ def _model():
 
 
 def test_robust_updates_are_registered():
-    from wasserstein_est.robust.update import kl_robust_update, wdr_update
+    from wasserstein_est.updates.robust.update import kl_robust_update, wdr_update
 
     assert UPDATES["wdr"] is wdr_update and UPDATES["kl_robust"] is kl_robust_update
 
@@ -90,7 +90,8 @@ def test_run_filter_robust_bad_parameters_name_them(data):
 def test_the_docstring_examples_run():
     import doctest
 
-    from wasserstein_est.robust import frank_wolfe, problems, update
+    from wasserstein_est.suite import robust as problems
+    from wasserstein_est.updates.robust import frank_wolfe, update
 
     for mod in (frank_wolfe, update, problems):
         failed, _ = doctest.testmod(mod, raise_on_error=False, verbose=False)

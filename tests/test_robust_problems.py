@@ -61,7 +61,7 @@ def test_malformed_files_name_file_and_field(tmp_path):
 
 
 def test_installed_robust_suite_is_found_from_another_cwd_and_equals_the_repository_files(monkeypatch, tmp_path):
-    from wasserstein_est.robust.problems import installed_robust_suite
+    from wasserstein_est.suite.robust import installed_robust_suite
 
     monkeypatch.chdir(tmp_path)
     d = installed_robust_suite()
@@ -77,7 +77,7 @@ def test_the_installed_distribution_ships_the_robust_files_byte_for_byte():
     # wasserstein_est/problem_suite/robust/; an editable install ships none and reads problems/robust/ itself.
     from importlib import metadata
 
-    from wasserstein_est.robust.problems import installed_robust_suite
+    from wasserstein_est.suite.robust import installed_robust_suite
 
     shipped = [f for f in metadata.files("wasserstein_est") or []
                if f.parts[:3] == ("wasserstein_est", "problem_suite", "robust") and f.name.endswith(".json")]
@@ -97,8 +97,7 @@ def test_pyproject_ships_the_robust_subfolder():
 
 
 def test_missing_installed_robust_suite_says_what_to_do(monkeypatch, tmp_path):
-    from wasserstein_est import problems
-    from wasserstein_est.robust import problems as rp
+    from wasserstein_est.suite import problems
 
     monkeypatch.setattr(problems, "installed_suite", lambda: tmp_path)
     with pytest.raises(we.ProblemFileError, match=r"installed robust problems .* are missing: reinstall"):

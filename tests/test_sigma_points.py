@@ -11,8 +11,8 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from filterpy.kalman import unscented_transform as fp_unscented_transform
 
 import wasserstein_est as we
-from wasserstein_est.nonlinear import NonlinearMeasurement, linearize
-from wasserstein_est.unscented import DEFAULT_PARAMS, check_unscented_params, sigma_points, unscented_transform
+from wasserstein_est.models.nonlinear import NonlinearMeasurement, linearize
+from wasserstein_est.models.unscented import DEFAULT_PARAMS, check_unscented_params, sigma_points, unscented_transform
 
 # (alpha, beta, kappa): the package default, Stone Soup's UKF default (kappa = 3 - n for n = 3),
 # a small spread with a negative central weight, Julier's kappa = 3 - n, and beta = 0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import wasserstein_est as we
-from wasserstein_est.kalman import linear_update_batch
+from wasserstein_est.updates.kalman import linear_update_batch
 
 F = np.array([[1.0, 1.0], [0.0, 1.0]])
 Q = 0.01 * np.eye(2)
@@ -136,8 +136,7 @@ def test_trial_errors_name_the_trial_and_the_argument():
 @pytest.mark.parametrize("m", [1, 2])
 def test_trials_from_one_prior_compute_the_covariance_part_once(m, monkeypatch):
     """B trials from one prior share every covariance until a missing row splits them: computed once, same numbers."""
-    from wasserstein_est import trials
-
+    from wasserstein_est.filtering import trials
     sizes = []
     name = "_scalar_covariance_part" if m == 1 else "_covariance_part"
     real = getattr(trials, name)
@@ -167,8 +166,7 @@ def test_trials_from_one_prior_compute_the_covariance_part_once(m, monkeypatch):
 
 def test_trials_reuse_the_covariance_part_at_the_fixed_point(monkeypatch):
     """Distinct priors: once the stacked covariances repeat bit for bit, the part is reused (same numbers)."""
-    from wasserstein_est import trials
-
+    from wasserstein_est.filtering import trials
     calls = []
     real = trials._scalar_covariance_part
     monkeypatch.setattr(trials, "_scalar_covariance_part", lambda covs, *a: calls.append(1) or real(covs, *a))
@@ -262,8 +260,7 @@ def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
 
 def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     """A model whose Riccati recursion ends on a 2-cycle in float64 (no fixed point) still reuses, bit for bit."""
-    from wasserstein_est import filtering
-
+    from wasserstein_est.filtering import loop as filtering
     calls = []
     real = filtering._fast_covariance_part
     monkeypatch.setattr(filtering, "_fast_covariance_part", lambda *a: calls.append(1) or real(*a))

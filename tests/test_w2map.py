@@ -5,8 +5,8 @@ import pytest
 from scipy.special import logsumexp
 
 import wasserstein_est as we
-from wasserstein_est.joint_sampling import sample_joint
-from wasserstein_est.w2map import gain_features, n_coefficients
+from wasserstein_est.updates.joint_sampling import sample_joint
+from wasserstein_est.updates.w2map import gain_features, n_coefficients
 
 
 def _mixture_1d():

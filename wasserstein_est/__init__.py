@@ -10,7 +10,11 @@ Every public name is reachable as ``wasserstein_est.NAME`` and is imported on
 first use (PEP 562): ``import wasserstein_est`` loads no solver, and a user of
 the closed forms pays for NumPy and SciPy only.  The layers:
 
-- ``wasserstein_est`` -- types, closed-form updates, W2 distances (NumPy/SciPy);
+- ``wasserstein_est`` -- NumPy/SciPy only, grouped by role: ``types/`` (beliefs:
+  Gaussian, mixture, ensemble), ``models/`` (dynamics and sensors), ``updates/``
+  (one family a module: Kalman, GSF, mixture noise, W2 map, robust, ensemble/OT),
+  ``filtering/`` (predict, the loop, trials), ``objectives/`` (W2 distances and the
+  paper's costs), ``suite/`` (problem files);
 - ``wasserstein_est.programs`` -- the cvxpy and CasADi formulations;
 - ``wasserstein_est.experiments`` -- the Duffing experiment (scikit-learn,
   matplotlib, Dask).
@@ -44,6 +48,10 @@ Robust filtering (Wasserstein distributionally robust Kalman filter, NeurIPS 201
     installed_robust_suite
 Map-level W2 estimator
     fit_w2_map, w2map_update, W2Map, W2MapResult, sample_joint
+Ensembles and optimal-transport ensemble filters
+    Ensemble, EnsembleStep, enkf_update, pf_update, etpf_update,
+    hybrid_etpf_update, Localization, gaspari_cohn, lorenz63_dynamics,
+    lorenz96_dynamics
 Problem suite
     Problem, load_problem, load_suite
 Errors and warnings
@@ -57,37 +65,37 @@ __version__ = "0.1.0"
 #: public name -> module (relative to this package) that defines it.
 _LAZY = {
     # types
-    "Gaussian": ".distributions",
-    "GaussianMixture": ".distributions",
-    "LinearMeasurement": ".measurement",
-    "NonlinearMeasurement": ".nonlinear",
+    "Gaussian": ".types.gaussian",
+    "GaussianMixture": ".types.gaussian",
+    "LinearMeasurement": ".models.measurement",
+    "NonlinearMeasurement": ".models.nonlinear",
     # closed-form updates
-    "KalmanStep": ".kalman",
-    "gain_update": ".kalman",
-    "kalman_gain": ".kalman",
-    "kalman_step": ".kalman",
-    "kalman_update": ".kalman",
-    "kalman_update_batch": ".kalman",
-    "GSFStep": ".gsf",
-    "gsf_step": ".gsf",
-    "gsf_update": ".gsf",
-    "gsf_update_batch": ".gsf",
-    "mixture_noise_update": ".mixture_noise",
-    "reduce_mixture": ".reduction",
-    "linearize": ".nonlinear",
+    "KalmanStep": ".updates.kalman",
+    "gain_update": ".updates.kalman",
+    "kalman_gain": ".updates.kalman",
+    "kalman_step": ".updates.kalman",
+    "kalman_update": ".updates.kalman",
+    "kalman_update_batch": ".updates.kalman",
+    "GSFStep": ".updates.gsf",
+    "gsf_step": ".updates.gsf",
+    "gsf_update": ".updates.gsf",
+    "gsf_update_batch": ".updates.gsf",
+    "mixture_noise_update": ".updates.mixture_noise",
+    "reduce_mixture": ".updates.reduction",
+    "linearize": ".models.nonlinear",
     # sigma points
-    "sigma_points": ".unscented",
-    "unscented_transform": ".unscented",
+    "sigma_points": ".models.unscented",
+    "unscented_transform": ".models.unscented",
     # objectives and W2 distances
-    "bures_w2_squared": ".wasserstein",
-    "w2_gaussian": ".wasserstein",
-    "w2_to_dirac": ".wasserstein",
-    "component_costs": ".objectives",
-    "error_map": ".objectives",
-    "gsf_bound_objective": ".objectives",
-    "joint_second_moment": ".objectives",
-    "ngsf_objective": ".objectives",
-    "w2_squared_linear_map": ".objectives",
+    "bures_w2_squared": ".objectives.wasserstein",
+    "w2_gaussian": ".objectives.wasserstein",
+    "w2_to_dirac": ".objectives.wasserstein",
+    "component_costs": ".objectives.costs",
+    "error_map": ".objectives.costs",
+    "gsf_bound_objective": ".objectives.costs",
+    "joint_second_moment": ".objectives.costs",
+    "ngsf_objective": ".objectives.costs",
+    "w2_squared_linear_map": ".objectives.costs",
     # programs (cvxpy / CasADi), loaded on first use
     "solve_kalman_w2": ".programs.linear_map",
     "solve_gsf_bound": ".programs.linear_map",
@@ -95,47 +103,58 @@ _LAZY = {
     "ngsf_analytic_optimum": ".programs.ngsf",
     "w2_mixture": ".programs.mixture_w2",
     # dynamics and filtering
-    "LinearDynamics": ".dynamics",
-    "NonlinearDynamics": ".dynamics",
-    "predict": ".prediction",
-    "predict_monte_carlo": ".prediction",
-    "MonteCarloPrediction": ".prediction",
-    "run_filter": ".filtering",
+    "LinearDynamics": ".models.dynamics",
+    "NonlinearDynamics": ".models.dynamics",
+    "predict": ".filtering.prediction",
+    "predict_monte_carlo": ".filtering.prediction",
+    "MonteCarloPrediction": ".filtering.prediction",
+    "run_filter": ".filtering.loop",
     # many trials at once
-    "GaussianTrials": ".trials",
-    "MixtureTrials": ".trials",
-    "kalman_update_trials": ".trials",
-    "gsf_update_trials": ".trials",
-    "predict_trials": ".trials",
-    "run_filter_trials": ".trials",
-    "TrialsStep": ".trials",
-    "TrialsRun": ".trials",
-    "FilterRun": ".filtering",
-    "UPDATES": ".filtering",
+    "GaussianTrials": ".filtering.trials",
+    "MixtureTrials": ".filtering.trials",
+    "kalman_update_trials": ".filtering.trials",
+    "gsf_update_trials": ".filtering.trials",
+    "predict_trials": ".filtering.trials",
+    "run_filter_trials": ".filtering.trials",
+    "TrialsStep": ".filtering.trials",
+    "TrialsRun": ".filtering.trials",
+    "FilterRun": ".filtering.loop",
+    "UPDATES": ".filtering.loop",
     # robust filtering
-    "WDRResult": ".robust.frank_wolfe",
-    "wdr_frank_wolfe": ".robust.frank_wolfe",
-    "wdr_frank_wolfe_batch": ".robust.frank_wolfe",
-    "RobustStep": ".robust.update",
-    "wdr_update": ".robust.update",
-    "kl_robust_update": ".robust.update",
-    "kl_inflation": ".robust.update",
+    "WDRResult": ".updates.robust.frank_wolfe",
+    "wdr_frank_wolfe": ".updates.robust.frank_wolfe",
+    "wdr_frank_wolfe_batch": ".updates.robust.frank_wolfe",
+    "RobustStep": ".updates.robust.update",
+    "wdr_update": ".updates.robust.update",
+    "kl_robust_update": ".updates.robust.update",
+    "kl_inflation": ".updates.robust.update",
     "solve_wdr_sdp": ".programs.wdr_sdp",
     "worst_case_mse_sdp": ".programs.wdr_sdp",
-    "load_robust_problem": ".robust.problems",
-    "load_robust_suite": ".robust.problems",
-    "RobustProblem": ".robust.problems",
-    "installed_robust_suite": ".robust.problems",
+    "load_robust_problem": ".suite.robust",
+    "load_robust_suite": ".suite.robust",
+    "RobustProblem": ".suite.robust",
+    "installed_robust_suite": ".suite.robust",
     # map-level W2 estimator (cvxpy / CasADi loaded only by solver="cvxpy" and map_class="joint")
-    "fit_w2_map": ".w2map",
-    "w2map_update": ".w2map",
-    "W2Map": ".w2map",
-    "W2MapResult": ".w2map",
-    "sample_joint": ".joint_sampling",
+    "fit_w2_map": ".updates.w2map",
+    "w2map_update": ".updates.w2map",
+    "W2Map": ".updates.w2map",
+    "W2MapResult": ".updates.w2map",
+    "sample_joint": ".updates.joint_sampling",
+    # ensembles and optimal-transport ensemble filters
+    "Ensemble": ".types.ensemble",
+    "EnsembleStep": ".updates.ensemble.common",
+    "enkf_update": ".updates.ensemble.enkf",
+    "pf_update": ".updates.ensemble.pf",
+    "etpf_update": ".updates.ensemble.etpf",
+    "hybrid_etpf_update": ".updates.ensemble.hybrid",
+    "Localization": ".updates.ensemble.localization",
+    "gaspari_cohn": ".updates.ensemble.localization",
+    "lorenz63_dynamics": ".models.lorenz",
+    "lorenz96_dynamics": ".models.lorenz",
     # problem suite
-    "Problem": ".problems",
-    "load_problem": ".problems",
-    "load_suite": ".problems",
+    "Problem": ".suite.problems",
+    "load_problem": ".suite.problems",
+    "load_suite": ".suite.problems",
     # errors and warnings
     "SolverFailedError": ".errors",
     "NGSFFallbackWarning": ".errors",

@@ -51,8 +51,8 @@ def _cmd_compare(args) -> int:
     from .programs.compare_robust import compare_robust
     from .programs.ngsf import METHODS
     from .errors import ProblemFileError
-    from .problems import load_suite
-    from .robust.problems import load_robust_suite
+    from .suite.problems import load_suite
+    from .suite.robust import load_robust_suite
 
     def fail(message: str) -> int:
         print(f"wasserstein-est compare: {' '.join(str(message).split())}", file=sys.stderr)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wasserstein_est.robust.frank_wolfe import wdr_frank_wolfe
-from wasserstein_est.robust.problems import SCHEMA
+from wasserstein_est.updates.robust.frank_wolfe import wdr_frank_wolfe
+from wasserstein_est.suite.robust import SCHEMA
 
 OUT = Path(__file__).parent
 

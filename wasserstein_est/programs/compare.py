@@ -37,12 +37,12 @@ import warnings
 import cvxpy as cp
 import numpy as np
 
-from ..kalman import kalman_gains
+from ..updates.kalman import kalman_gains
 from ..errors import NGSFFallbackWarning, SolverFailedError
 from .linear_map import normal_equations_gains, solve_gsf_bound, solve_kalman_w2
 from .ngsf import METHODS, get_ngsf_solver, ngsf_analytic_optimum, ngsf_update
-from ..objectives import component_costs, joint_second_moment, w2_squared_linear_map
-from ..problems import Problem
+from ..objectives.costs import component_costs, joint_second_moment, w2_squared_linear_map
+from ..suite.problems import Problem
 
 #: cvxpy solvers tried by default (conic or QP solvers that accept a sum of squares).
 CANDIDATE_CVXPY_SOLVERS = ("CLARABEL", "SCS", "OSQP", "ECOS", "CVXOPT", "PIQP", "PROXQP")

@@ -2,7 +2,7 @@ r"""The robust instances (``problems/robust/``) in ``wasserstein-est compare``: 
 
 Rows have the columns of :data:`~wasserstein_est.programs.compare.COLUMNS`:
 
-- ``frank_wolfe``: :func:`~wasserstein_est.robust.frank_wolfe.wdr_frank_wolfe`
+- ``frank_wolfe``: :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe`
   at its default tolerance (relative duality gap :math:`10^{-12}`);
 - ``cvxpy/<SOLVER>``: :func:`~wasserstein_est.programs.wdr_sdp.solve_wdr_sdp`
   with each chosen solver that handles PSD cones (:data:`SDP_SOLVERS`),
@@ -35,8 +35,8 @@ import warnings
 
 import numpy as np
 
-from ..robust.frank_wolfe import wdr_frank_wolfe
-from ..robust.problems import RobustProblem
+from ..updates.robust.frank_wolfe import wdr_frank_wolfe
+from ..suite.robust import RobustProblem
 
 #: cvxpy solvers that handle PSD cones, in the order they are tried.
 SDP_SOLVERS = ("CLARABEL", "SCS", "CVXOPT", "MOSEK")

@@ -33,15 +33,15 @@ import cvxpy as cp
 import numpy as np
 
 from .._validation import PSD_RTOL, check_array, check_covariance
-from ..distributions import Gaussian, GaussianMixture
+from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import SolverFailedError
-from ..gsf import _check_mixture_pair
-from ..kalman import kalman_gains
+from ..updates.gsf import _check_mixture_pair
+from ..updates.kalman import kalman_gains
 from ..linalg import psd_factor
-from ..measurement import LinearMeasurement
-from ..nonlinear import NonlinearMeasurement, component_models, per_component
-from ..objectives import joint_second_moment, linear_map_cost
-from ..wasserstein import power_of_two_scale
+from ..models.measurement import LinearMeasurement
+from ..models.nonlinear import NonlinearMeasurement, component_models, per_component
+from ..objectives.costs import joint_second_moment, linear_map_cost
+from ..objectives.wasserstein import power_of_two_scale
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -251,7 +251,7 @@ def solve_kalman_w2(
         Prior mean and error covariance.
     meas : LinearMeasurement
     estimate_cov, cross_moment : array-like (n, n), optional
-        See :func:`~wasserstein_est.objectives.joint_second_moment`.  With a
+        See :func:`~wasserstein_est.objectives.costs.joint_second_moment`.  With a
         non-zero ``cross_moment`` the paper's closed form no longer applies;
         the program still returns the best linear map, and the reference is
         the normal equations (:func:`normal_equations_gains`).
@@ -358,7 +358,7 @@ def solve_gsf_bound(
     eqs. (Hi), (Gi); the result compares with them.  A nonlinear sensor is
     linearized per component first (``linearization``), so that component
     :math:`i` uses its own :math:`C_i` and :math:`R_i` (sigma points set by
-    ``unscented_params``, as in :func:`~wasserstein_est.gsf.gsf_update`).
+    ``unscented_params``, as in :func:`~wasserstein_est.updates.gsf.gsf_update`).
 
     Like :func:`solve_kalman_w2`, the program is solved on data divided by a
     power of two of its size (objective multiplied back), and about the
@@ -371,7 +371,7 @@ def solve_gsf_bound(
         M components of dimension n.
     meas : LinearMeasurement or NonlinearMeasurement
     linearization : {"unscented", "first-order"}
-        For a nonlinear sensor (see :func:`~wasserstein_est.nonlinear.linearize`).
+        For a nonlinear sensor (see :func:`~wasserstein_est.models.nonlinear.linearize`).
     unscented_params : dict, optional
         Sigma-point parameters ``alpha``, ``beta``, ``kappa``.
     solver : str

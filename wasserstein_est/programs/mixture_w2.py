@@ -10,7 +10,7 @@ squared Bures-Wasserstein distances as costs:
     \quad \text{s.t.} \quad \sum_k \pi_{ik} = \lambda^a_i,\; \sum_i \pi_{ik} = \lambda^b_k.
 
 :math:`MW_2` is a metric on mixtures, zero for identical mixtures, equal to
-:func:`~wasserstein_est.wasserstein.w2_gaussian` for single Gaussians, and an
+:func:`~wasserstein_est.objectives.wasserstein.w2_gaussian` for single Gaussians, and an
 upper bound of the true :math:`W_2` (every component coupling is a coupling).
 
 Two solvers of the transport LP (Delon and Desolneux 2020, their equation 4.3):
@@ -24,26 +24,21 @@ Two solvers of the transport LP (Delon and Desolneux 2020, their equation 4.3):
   :data:`LP_MAX_PAIRS` component pairs.
 
 The costs are computed on data scaled by one power of two
-(:func:`~wasserstein_est.wasserstein.bures_w2_scaled`) and the LP is solved
+(:func:`~wasserstein_est.objectives.wasserstein.bures_w2_scaled`) and the LP is solved
 on the scaled costs, so the distance does not depend on the units and
 covariances up to 1e308 give finite costs.
 """
 
 from __future__ import annotations
 
-import warnings
-from functools import lru_cache
-
 import numpy as np
 
-from ..distributions import GaussianMixture
+from ..types.gaussian import GaussianMixture
 from ..errors import SolverFailedError
-from ..wasserstein import bures_w2_scaled, bures_w2_squared
+from ..objectives.wasserstein import bures_w2_scaled, bures_w2_squared
+from .transport_lp import LP_MAX_PAIRS, solve_transport_lp
 
 
-#: Largest M_a * M_b for ``method="lp"``: cvxpy's DPP tensor has (M_a M_b)^2 entries
-#: (60 GiB at 300 x 300); at 50 x 50 pairs it compiles in about a second.
-LP_MAX_PAIRS = 2500
 
 METHODS = ("emd", "lp")
 
@@ -58,25 +53,6 @@ def _scaled_costs(a: GaussianMixture, b: GaussianMixture) -> tuple[np.ndarray, f
     return bures_w2_scaled(a.means[:, None], a.covs[:, None], b.means[None], b.covs[None])
 
 
-class _TransportLP:
-    def __init__(self, Ma: int, Mb: int):
-        import cvxpy as cp  # only for method="lp": the default path needs POT alone
-
-        self.D = cp.Parameter((Ma, Mb), nonneg=True)
-        self.wa = cp.Parameter(Ma, nonneg=True)
-        self.wb = cp.Parameter(Mb, nonneg=True)
-        self.plan = cp.Variable((Ma, Mb), nonneg=True)
-        cons = [cp.sum(self.plan, axis=1) == self.wa, cp.sum(self.plan, axis=0) == self.wb]
-        self.problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(self.D, self.plan))), cons)
-        if not self.problem.is_dpp():  # a programming error
-            raise AssertionError("the transport LP must be DPP")
-
-
-@lru_cache(maxsize=16)
-def _lp(Ma: int, Mb: int) -> _TransportLP:
-    return _TransportLP(Ma, Mb)
-
-
 def _solve_emd(D: np.ndarray, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
     import ot  # POT, loaded on first use
 
@@ -87,38 +63,6 @@ def _solve_emd(D: np.ndarray, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
         raise SolverFailedError(f"transport LP: POT's network simplex stopped: {log['warning']}", "emd_" + str(
             log.get("result_code")))
     return np.asarray(plan, dtype=float)
-
-
-def _solve_lp(D: np.ndarray, wa: np.ndarray, wb: np.ndarray, solver: str) -> np.ndarray:
-    import cvxpy as cp
-
-    from .linear_map import CLARABEL_TIGHT
-
-    Ma, Mb = D.shape
-    if Ma * Mb > LP_MAX_PAIRS:
-        raise ValueError(
-            f"method='lp' is limited to M_a * M_b <= {LP_MAX_PAIRS} component pairs (its cvxpy form grows as "
-            f"(M_a M_b)^2); got {Ma} x {Mb}: use method='emd'"
-        )
-    lp = _lp(Ma, Mb)
-    lp.D.value, lp.wa.value, lp.wb.value = D, wa, wb
-    # Tight tolerances first: the distance is the square root of the LP optimum, so an
-    # optimality gap of 1e-8 (Clarabel's default) shows as ~1e-4 in MW2 between identical
-    # mixtures.  When Clarabel cannot reach them ("optimal_inaccurate", seen on some
-    # reduction steps of the Duffing campaign), it is re-solved at its defaults.
-    attempts = [CLARABEL_TIGHT, {}] if solver == "CLARABEL" else [{}]
-    for opts in attempts:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": status checked below
-            try:
-                lp.problem.solve(solver=solver, **opts)
-            except cp.error.SolverError as exc:
-                raise SolverFailedError(f"transport LP: solver {solver} failed: {exc}", "solver_error") from None
-        if lp.problem.status == cp.OPTIMAL:
-            break
-    else:
-        raise SolverFailedError(f"transport LP: status {lp.problem.status!r}", str(lp.problem.status))
-    return np.clip(lp.plan.value, 0.0, None)
 
 
 def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, method: str = "emd", solver: str = "CLARABEL",
@@ -184,7 +128,12 @@ def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, method: str = "emd", s
         # the LP sees costs of order one (a power-of-two rescaling, exact), whatever the units
         top = float(np.max(D))
         unit = 1.0 if top == 0.0 else float(np.ldexp(1.0, int(np.frexp(top)[1])))
-        plan = _solve_lp(D / unit, a.weights, b.weights, solver)
+        if D.size > LP_MAX_PAIRS:
+            raise ValueError(
+                f"method='lp' is limited to M_a * M_b <= {LP_MAX_PAIRS} component pairs (its cvxpy form grows as "
+                f"(M_a M_b)^2); got {D.shape[0]} x {D.shape[1]}: use method='emd'"
+            )
+        plan = solve_transport_lp(D / unit, a.weights, b.weights, solver, what="transport LP")
     cost = float(np.sum(plan * D))
     dist = float(s * np.sqrt(max(cost, 0.0)))
     return (dist, plan) if return_plan else dist

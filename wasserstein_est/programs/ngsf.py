@@ -45,13 +45,13 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .._interrupt import InterruptGuard
-from ..distributions import GaussianMixture
+from ..types.gaussian import GaussianMixture
 from ..errors import NGSFFallbackWarning
-from ..gsf import _check_mixture_pair, gsf_step
-from ..kalman import joseph_covariance, kalman_gains
-from ..nonlinear import component_models, per_component
-from ..objectives import costs_per_component
-from ..wasserstein import power_of_two_scale
+from ..updates.gsf import _check_mixture_pair, gsf_step
+from ..updates.kalman import joseph_covariance, kalman_gains
+from ..models.nonlinear import component_models, per_component
+from ..objectives.costs import costs_per_component
+from ..objectives.wasserstein import power_of_two_scale
 
 METHODS = ("ipopt", "sqpmethod", "slsqp")
 
@@ -126,7 +126,7 @@ def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas, linearization: s
     prior_mixture : GaussianMixture
     meas : LinearMeasurement or NonlinearMeasurement
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
 
     Returns
     -------
@@ -342,7 +342,7 @@ def ngsf_update(
         ``rho = 0`` fixes the weights at the GSF's (and the gains then
         converge to the Kalman gains: the GSF).
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
     method : {"ipopt", "sqpmethod", "slsqp"}
     max_iter : int
         Iteration limit, a positive integer.

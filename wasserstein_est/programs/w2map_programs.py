@@ -1,6 +1,6 @@
 r"""The map-level W2 fits as programs: the GSF-class least squares in cvxpy, the joint fit on CasADi/Ipopt.
 
-Both work in the scaled coordinates of :mod:`~wasserstein_est.w2map` (centred,
+Both work in the scaled coordinates of :mod:`~wasserstein_est.updates.w2map` (centred,
 :math:`x` divided by one scalar, each :math:`y_k` by its spread), where the
 objective is :math:`O(1)`.
 
@@ -15,7 +15,7 @@ is linear in the coefficients :math:`\Theta = [a_i^T; B_i^T]_i`, with features
 :func:`gsf_class_program` states it in cvxpy (DPP: built once per shape, the
 whitened features :math:`\Phi D^{-1}/\sqrt N` and :math:`\sqrt\rho D^{-1}` enter
 as parameters, :math:`D` the column RMS), solved by Clarabel; it is the
-teaching form of :func:`~wasserstein_est.w2map.lstsq_fit` and gives the same
+teaching form of :func:`~wasserstein_est.updates.w2map.lstsq_fit` and gives the same
 coefficients.
 
 Joint class (non-convex)
@@ -43,7 +43,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..w2map import _softmax, gain_features, quadratic_features, quadratic_size
+from ..updates.w2map import _softmax, gain_features, quadratic_features, quadratic_size
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -68,7 +68,7 @@ def gsf_class_program(Phi: np.ndarray, Xs: np.ndarray, ridge: float = 0.0, *, so
     Parameters
     ----------
     Phi : ndarray (N, p)
-        Features :math:`\phi(y_j)` (:func:`~wasserstein_est.w2map.gain_features`).
+        Features :math:`\phi(y_j)` (:func:`~wasserstein_est.updates.w2map.gain_features`).
     Xs : ndarray (N, n)
         Scaled states.
     ridge : float

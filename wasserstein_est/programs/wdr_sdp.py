@@ -1,7 +1,7 @@
 r"""The Wasserstein minimax MSE problem as an SDP in cvxpy (Clarabel by default, any SDP solver).
 
 The convex program of Shafieezadeh-Abadeh et al. (NeurIPS 2018, Section 3;
-see :mod:`wasserstein_est.robust.frank_wolfe`) becomes an SDP with two
+see :mod:`wasserstein_est.updates.robust.frank_wolfe`) becomes an SDP with two
 standard liftings:
 
 - the Gelbrich term: :math:`\mathrm{tr}(\Sigma^{1/2} S \Sigma^{1/2})^{1/2}
@@ -55,7 +55,7 @@ import numpy as np
 from .._validation import check_array
 from ..errors import SolverFailedError
 from ..linalg import symmetric_part
-from ..robust.frank_wolfe import bayes_gain, check_wdr_inputs
+from ..updates.robust.frank_wolfe import bayes_gain, check_wdr_inputs
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -207,7 +207,7 @@ def solve_wdr_sdp(mu, Sigma, n: int, rho: float, *, solver: str = DEFAULT_SOLVER
     Raises
     ------
     ValueError
-        On bad inputs (as :func:`~wasserstein_est.robust.frank_wolfe.wdr_frank_wolfe`)
+        On bad inputs (as :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe`)
         or a solver that is not installed.
     SolverFailedError
         If the solver errors or returns a status other than optimal.

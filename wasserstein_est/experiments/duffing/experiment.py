@@ -44,14 +44,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ...distributions import Gaussian, GaussianMixture
+from ...types.gaussian import Gaussian, GaussianMixture
 from .dynamics import DEFAULT_RK4_STEP, propagate
 from .filters import FILTER_NAMES, FilterFailure, RegularizedParticleFilter, make_filter
 from .scores import ENERGY_SAMPLES, energy_score, kde_log_score
 from ...errors import SolverFailedError
 from ...programs.mixture_w2 import w2_mixture
-from ...measurement import LinearMeasurement
-from ...nonlinear import NonlinearMeasurement
+from ...models.measurement import LinearMeasurement
+from ...models.nonlinear import NonlinearMeasurement
 
 MEASUREMENTS = ("full", "position", "range", "cubic")
 LINEARIZATIONS = ("unscented", "first-order")

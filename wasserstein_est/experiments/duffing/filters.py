@@ -4,7 +4,7 @@ Each filter keeps its own belief and, per sample interval, propagates it
 through the Duffing dynamics and updates it with the measurement:
 
 - ``gsf``, ``ngsf``, ``ngsf_tr``: the paper's procedure.  The Monte Carlo
-  prediction (:func:`~wasserstein_est.prediction.predict_monte_carlo`: sample
+  prediction (:func:`~wasserstein_est.filtering.prediction.predict_monte_carlo`: sample
   the belief, propagate the cloud, fit a Gaussian mixture with scikit-learn),
   then the mixture update (GSF, nGSF, or nGSF with the trust region
   ``KL <= rho``).
@@ -12,21 +12,21 @@ through the Duffing dynamics and updates it with the measurement:
   Gaussian kernel jitter of Silverman bandwidth scaled by the weighted
   covariance: the dynamics have no process noise, so plain resampling would
   collapse the cloud).
-- ``ukf``: an unscented Kalman filter (:func:`~wasserstein_est.prediction.predict`
+- ``ukf``: an unscented Kalman filter (:func:`~wasserstein_est.filtering.prediction.predict`
   with ``method="unscented"``); for a linear sensor its update is the Kalman update.
 
 The dynamics are :func:`~.dynamics.duffing_dynamics`, a
-:class:`~wasserstein_est.dynamics.NonlinearDynamics`; the updates are the
-entries of :data:`~wasserstein_est.filtering.UPDATES`.
+:class:`~wasserstein_est.models.dynamics.NonlinearDynamics`; the updates are the
+entries of :data:`~wasserstein_est.filtering.loop.UPDATES`.
 - ``w2map``, ``enkf``, ``w2map_joint``: the same Monte Carlo prediction, then
-  the W2-to-Dirac map update (:func:`~wasserstein_est.w2map.w2map_update`,
+  the W2-to-Dirac map update (:func:`~wasserstein_est.updates.w2map.w2map_update`,
   ``UPDATES["w2map"]``) of class ``"gsf"``, ``"affine"`` (the stochastic
   ensemble Kalman analysis: joint samples moved by the fitted affine map) and
   ``"joint"`` (weights fitted too, CasADi/Ipopt); the transported samples are
   refitted to a ``components``-mixture.  Under mixture noise they assume
   Gaussian noise with the moment-matched covariance, like the GSF.
 - ``gsf_mix``: the GSF with the measurement noise modelled as a Gaussian
-  mixture (:func:`~wasserstein_est.mixture_noise.mixture_noise_update`),
+  mixture (:func:`~wasserstein_est.updates.mixture_noise.mixture_noise_update`),
   reduced back to ``components`` after each update.
 
 Under mixture noise the particle filter uses the exact mixture likelihood;
@@ -46,17 +46,17 @@ from functools import partial
 
 import numpy as np
 
-from ...distributions import Gaussian, GaussianMixture
+from ...types.gaussian import Gaussian, GaussianMixture
 from ...errors import NGSFFallbackWarning, SolverFailedError, W2MapFallbackWarning
-from ...filtering import UPDATES, apply_update
-from ...mixture_noise import mixture_noise_update
-from ...nonlinear import NonlinearMeasurement
-from ... import prediction
-from ...prediction import predict, predict_monte_carlo
+from ...filtering.loop import UPDATES, apply_update
+from ...updates.mixture_noise import mixture_noise_update
+from ...models.nonlinear import NonlinearMeasurement
+from ...filtering import prediction
+from ...filtering.prediction import predict, predict_monte_carlo
 from .dynamics import duffing_dynamics
 
 FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf", "gsf_mix", "w2map", "enkf", "w2map_joint")
-#: The map class of :func:`~wasserstein_est.w2map.w2map_update` behind each W2-map filter.
+#: The map class of :func:`~wasserstein_est.updates.w2map.w2map_update` behind each W2-map filter.
 W2MAP_CLASSES = {"w2map": "gsf", "enkf": "affine", "w2map_joint": "joint"}
 
 
@@ -79,7 +79,7 @@ class Estimate:
 
 
 def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixture:
-    """:func:`wasserstein_est.prediction.fit_mixture` (full covariances, ``reg_covar`` 1e-6) for a cloud.
+    """:func:`wasserstein_est.filtering.prediction.fit_mixture` (full covariances, ``reg_covar`` 1e-6) for a cloud.
 
     Raises
     ------
@@ -104,10 +104,10 @@ class MixtureCloudFilter:
     update ``UPDATES["w2map"]`` of one map class, which also draws from the trial's
     random stream (after the prediction).
 
-    The prediction is :func:`~wasserstein_est.prediction.predict_monte_carlo` through
-    :func:`~.dynamics.duffing_dynamics`, the update one of :data:`~wasserstein_est.filtering.UPDATES`
+    The prediction is :func:`~wasserstein_est.filtering.prediction.predict_monte_carlo` through
+    :func:`~.dynamics.duffing_dynamics`, the update one of :data:`~wasserstein_est.filtering.loop.UPDATES`
     (or the mixture-noise update for ``gsf_mix``): the same two calls as
-    :func:`~wasserstein_est.filtering.run_filter` with ``predict_method="monte-carlo"``.
+    :func:`~wasserstein_est.filtering.loop.run_filter` with ``predict_method="monte-carlo"``.
     """
 
     def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented",
@@ -215,7 +215,7 @@ class RegularizedParticleFilter:
 class UnscentedKalmanFilter:
     """UKF: unscented prediction through the Duffing flow; Kalman update, or for a nonlinear
     sensor the unscented (statistical-linearization) update, which is the UKF's.  The same two
-    calls as :func:`~wasserstein_est.filtering.run_filter` with ``update="kalman"`` and
+    calls as :func:`~wasserstein_est.filtering.loop.run_filter` with ``update="kalman"`` and
     ``predict_method="unscented"``."""
 
     name = "ukf"

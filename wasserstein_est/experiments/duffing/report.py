@@ -20,7 +20,7 @@ from .experiment import DuffingConfig, step_metrics, trial_streams
 from .filters import FILTER_NAMES, fit_mixture
 from .scores import ENERGY_SAMPLES, paired_difference
 from ... import __version__
-from ...distributions import Gaussian
+from ...types.gaussian import Gaussian
 from .dynamics import propagate
 
 METRIC_COLUMNS = (

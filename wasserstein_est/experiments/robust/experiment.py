@@ -17,7 +17,7 @@ the system of Sayed (2001),
 from :math:`\mathcal N(0, I)`:
 
 - ``kf``: the Kalman filter (the WKF with :math:`\rho = 0`);
-- ``wkf``: the Wasserstein filter, :func:`~wasserstein_est.robust.update.wdr_update`
+- ``wkf``: the Wasserstein filter, :func:`~wasserstein_est.updates.robust.update.wdr_update`
   after the nominal prediction, for each :math:`\rho` of the grid;
 - ``kl``: the KL-robust filter (``rkalman.m``, :math:`\tau = 0`) for each
   tolerance :math:`c` of the grid.  As in the authors' script it is run as
@@ -38,9 +38,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ...distributions import Gaussian
-from ...measurement import LinearMeasurement
-from ...robust.update import kl_inflation, wdr_update
+from ...types.gaussian import Gaussian
+from ...models.measurement import LinearMeasurement
+from ...updates.robust.update import kl_inflation, wdr_update
 
 A_NOMINAL = np.array([[0.9802, 0.0196], [0.0, 0.9802]])
 C_NOMINAL = np.array([[1.0, -1.0]])
@@ -174,7 +174,7 @@ def run_kf_batch(ys: np.ndarray) -> np.ndarray:
 
 def run_kl_batch(ys: np.ndarray, y0: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
     """:func:`run_kl` for B trajectories (ys (B, T, 1), y0 (B, 1)) and tolerances c (B,): (B, T, 2) twice."""
-    from ...robust.update import kl_inflation_batch
+    from ...updates.robust.update import kl_inflation_batch
 
     B, T, _ = ys.shape
     C, R = C_NOMINAL, R_NOMINAL
@@ -202,7 +202,7 @@ def run_wkf_batch(ys: np.ndarray, rho, tol: float) -> tuple[np.ndarray, np.ndarr
     Returns the estimates (B, T, 2), the Frank-Wolfe iterations and the steps that hit ``max_iter`` per
     trajectory (B,) each.
     """
-    from ...robust.frank_wolfe import wdr_frank_wolfe_batch
+    from ...updates.robust.frank_wolfe import wdr_frank_wolfe_batch
 
     B, T, _ = ys.shape
     C, R = C_NOMINAL, R_NOMINAL

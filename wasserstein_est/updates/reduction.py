@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distributions import GaussianMixture
-from .linalg import symmetric_part
-from .errors import SolverFailedError
+from ..types.gaussian import GaussianMixture
+from ..linalg import symmetric_part
+from ..errors import SolverFailedError
 
 
 @dataclass(frozen=True)
@@ -255,7 +255,7 @@ def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below
         cost, status = None, "not computed"
     else:
         try:
-            from .programs.mixture_w2 import w2_mixture  # loaded on first use
+            from ..programs.mixture_w2 import w2_mixture  # loaded on first use
 
             cost = w2_mixture(mixture, reduced)
         except SolverFailedError as exc:  # the reduction stands; only its cost is unknown

@@ -20,7 +20,7 @@ gives finite weights that sum to one.
 
 Far measurements.  The weights depend only on the differences of the
 squared Mahalanobis distances, which are computed from the differences of
-the predicted measurements (:func:`~wasserstein_est.kalman.relative_mahalanobis`)
+the predicted measurements (:func:`~wasserstein_est.updates.kalman.relative_mahalanobis`)
 instead of as a difference of two huge quadratic forms: at 1e8 sigma from two
 equally likely components the weights equal the prior's to ~1e-8 (the
 cancelling form gave [.269, .731] for [.3, .7]).  Limit: the distance to the
@@ -33,11 +33,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from .distributions import GaussianMixture
-from ._validation import as_measurement_batch
+from ..types.gaussian import GaussianMixture
+from .._validation import as_measurement_batch
 from .kalman import CovarianceForm, LinearUpdateBatch, check_linearization, linear_update_batch, measurement_batch
-from .measurement import LinearMeasurement
-from .nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
+from ..models.measurement import LinearMeasurement
+from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
 #: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
 #: distance) from every component is updated by :func:`gsf_step`, whose relative Mahalanobis distances
@@ -155,7 +155,7 @@ def gsf_update(
         Prior with M components of dimension n.
     meas : LinearMeasurement or NonlinearMeasurement
         The sensor, with C of shape (m, n); a nonlinear sensor is linearized
-        about each component (:mod:`wasserstein_est.nonlinear`).
+        about each component (:mod:`wasserstein_est.models.nonlinear`).
     y : array-like (m,)
         The measurement; also a column (m, 1), or a scalar when m = 1.
     covariance_form : {"joseph", "standard"}
@@ -165,7 +165,7 @@ def gsf_update(
         linearization per component (the extended Gaussian-sum filter).
     unscented_params : dict, optional
         Sigma-point ``alpha``, ``beta``, ``kappa`` (defaults 1, 2, 0;
-        :mod:`wasserstein_est.unscented`).
+        :mod:`wasserstein_est.models.unscented`).
 
     Returns
     -------

@@ -31,10 +31,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import check_array, check_covariance, check_weights
-from .distributions import Gaussian, GaussianMixture
-from .kalman import joseph_covariance
-from .measurement import LinearMeasurement
+from .._validation import check_array, check_covariance, check_weights
+from ..types.gaussian import Gaussian, GaussianMixture
+from ..updates.kalman import joseph_covariance
+from ..models.measurement import LinearMeasurement
 
 
 def joint_second_moment(

@@ -79,8 +79,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._validation import check_array, check_covariance
-from ..linalg import cholesky_or_raise, symmetric_part
+from ..._validation import check_array, check_covariance
+from ...linalg import cholesky_or_raise, symmetric_part
 
 #: Default relative duality gap.  The objective is flat at the optimum, so the
 #: gain (and the filter's trajectory) is accurate only to about the square

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_measurement_matrix, as_square, check_array, check_measurement, freeze
-from .distributions import _Frozen
+from .._validation import as_measurement_matrix, as_square, check_array, check_measurement, freeze
+from ..types.gaussian import _Frozen
 
 
 class LinearMeasurement(_Frozen):

@@ -28,12 +28,12 @@ import math
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
-from ._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
-from .distributions import Gaussian, _LOG_2PI
-from .linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
-from .measurement import LinearMeasurement
-from .nonlinear import LINEARIZATIONS, NonlinearMeasurement, component_models, innovation_residual
-from .wasserstein import power_of_two_scale
+from .._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
+from ..types.gaussian import Gaussian, _LOG_2PI
+from ..linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
+from ..models.measurement import LinearMeasurement
+from ..models.nonlinear import LINEARIZATIONS, NonlinearMeasurement, component_models, innovation_residual
+from ..objectives.wasserstein import power_of_two_scale
 
 CovarianceForm = Literal["joseph", "standard"]
 
@@ -409,7 +409,7 @@ def kalman_step(
     linearization : {"unscented", "first-order"}
     unscented_params : dict, optional
         Sigma-point ``alpha``, ``beta``, ``kappa`` of the unscented
-        linearization (defaults 1, 2, 0; :mod:`wasserstein_est.unscented`).
+        linearization (defaults 1, 2, 0; :mod:`wasserstein_est.models.unscented`).
 
     Returns
     -------

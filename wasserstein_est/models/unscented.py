@@ -16,7 +16,7 @@ These are FilterPy's ``MerweScaledSigmaPoints`` and Stone Soup's
 Defaults :math:`\alpha = 1, \beta = 2, \kappa = 0` (:data:`DEFAULT_PARAMS`):
 :math:`\lambda = 0`, so :math:`W^m_0 = 0` and every weight is non-negative for
 every :math:`n`; the statistical linearization's error covariance
-:math:`\Omega` (:mod:`wasserstein_est.nonlinear`) is then PSD.  A negative
+:math:`\Omega` (:mod:`wasserstein_est.models.nonlinear`) is then PSD.  A negative
 :math:`W^c_0` (e.g. small :math:`\alpha` with :math:`\beta < \alpha^2 - 1`)
 is allowed but can make :math:`\Omega` indefinite.
 
@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .linalg import psd_factor, symmetric_part
+from ..linalg import psd_factor, symmetric_part
 
 #: The package's sigma-point parameters unless told otherwise.
 DEFAULT_PARAMS = {"alpha": 1.0, "beta": 2.0, "kappa": 0.0}

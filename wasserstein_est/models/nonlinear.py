@@ -6,7 +6,7 @@ Each prior component :math:`\mathcal N(x_i, P_i)` is given its own affine model
 .. math:: y \approx C_i x + b_i + n_i, \qquad n_i \sim \mathcal N(0, R + \Omega_i),
 
 after which every linear machinery of the package applies unchanged
-(:func:`~wasserstein_est.gsf.gsf_update`, :func:`~wasserstein_est.kalman.kalman_update`,
+(:func:`~wasserstein_est.updates.gsf.gsf_update`, :func:`~wasserstein_est.updates.kalman.kalman_update`,
 the cvxpy programs, :func:`~wasserstein_est.programs.ngsf.ngsf_update`).  Two ways:
 
 ``"first-order"`` (extended Kalman / Gaussian-sum filter)
@@ -19,7 +19,7 @@ the cvxpy programs, :func:`~wasserstein_est.programs.ngsf.ngsf_update`).  Two wa
     :math:`P_{yy} = \sum_j w^c_j (g(\chi_j) - \bar y)(\cdot)^T`; then
     :math:`C_i = P_{xy}^T P_i^{-1}`, :math:`b_i = \bar y - C_i x_i` and the
     linearization error :math:`\Omega_i = P_{yy} - C_i P_i C_i^T` is added to
-    the noise.  The sigma points are :mod:`wasserstein_est.unscented`'s
+    the noise.  The sigma points are :mod:`wasserstein_est.models.unscented`'s
     (Cholesky factor; ``unscented_params`` sets :math:`\alpha, \beta, \kappa`,
     default 1, 2, 0, which keep every covariance weight non-negative, so
     :math:`\Omega_i` is PSD).
@@ -47,9 +47,9 @@ from typing import Literal
 
 import numpy as np
 
-from ._validation import as_square, check_array, check_measurement, freeze
-from .distributions import _Frozen
-from .linalg import symmetric_part
+from .._validation import as_square, check_array, check_measurement, freeze
+from ..types.gaussian import _Frozen
+from ..linalg import symmetric_part
 from .measurement import LinearMeasurement
 from .unscented import check_unscented_params, sigma_points
 

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validation import check_array
-from .distributions import Gaussian, GaussianMixture
-from .errors import ProblemFileError
-from .measurement import LinearMeasurement
-from .objectives import joint_second_moment
+from .._validation import check_array
+from ..types.gaussian import Gaussian, GaussianMixture
+from ..errors import ProblemFileError
+from ..models.measurement import LinearMeasurement
+from ..objectives.costs import joint_second_moment
 
 SCHEMA = "wasserstein_est.problem/1"
 _REQUIRED = {"schema", "name", "description", "prior", "measurement", "y", "reference"}
@@ -42,7 +42,7 @@ _NDIM = {"prior.weights": 1, "prior.means": 2, "prior.covs": 3, "measurement.C":
 #: Problem names are used on the command line and in tables.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 SUITE_PACKAGE = "wasserstein_est.problem_suite"
-_SOURCE_SUITE = Path(__file__).resolve().parent.parent / "problems"
+_SOURCE_SUITE = Path(__file__).resolve().parents[2] / "problems"
 _repr = reprlib.Repr()
 _repr.maxstring, _repr.maxother, _repr.maxlist, _repr.maxlevel = 60, 60, 4, 3
 

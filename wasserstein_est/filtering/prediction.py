@@ -1,7 +1,7 @@
 r"""The prediction step: a Gaussian or Gaussian-mixture belief pushed through the dynamics.
 
 For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
-:class:`~wasserstein_est.distributions.Gaussian`) and the dynamics
+:class:`~wasserstein_est.types.gaussian.Gaussian`) and the dynamics
 :math:`x' = f(x) + w`, :math:`w \sim \mathcal N(0, Q)`:
 
 ``"exact"`` (linear dynamics :math:`f(x) = F x + B u`)
@@ -14,7 +14,7 @@ For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
     :math:`x_i' = f(x_i)`, :math:`P_i' = J_i P_i J_i^T + Q` with
     :math:`J_i = \partial f/\partial x\,(x_i)`.
 ``"unscented"`` (per component)
-    the unscented transform (:func:`~wasserstein_est.unscented.unscented_transform`)
+    the unscented transform (:func:`~wasserstein_est.models.unscented.unscented_transform`)
     of :math:`\mathcal N(x_i, P_i)` through :math:`f`, plus :math:`Q`.
 ``"monte-carlo"`` (the paper's scheme, Section IV)
     draw :math:`N` samples of the belief, propagate each through :math:`f`,
@@ -36,12 +36,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validation import check_covariance, check_rng, freeze
-from .distributions import Gaussian, GaussianMixture, _check_n_samples
-from .dynamics import LinearDynamics, NonlinearDynamics
-from .errors import SolverFailedError
-from .linalg import cholesky_or_raise, symmetric_part
-from .unscented import unscented_transform
+from .._validation import check_covariance, check_rng, freeze
+from ..types.ensemble import Ensemble
+from ..types.gaussian import Gaussian, GaussianMixture, _check_n_samples
+from ..models.dynamics import LinearDynamics, NonlinearDynamics
+from ..errors import SolverFailedError
+from ..linalg import cholesky_or_raise, psd_factor, symmetric_part
+from ..models.unscented import unscented_transform
 
 PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
 
@@ -280,13 +281,39 @@ def _labelled_start(points: np.ndarray, labels: np.ndarray, M: int, reg_covar: f
     return GaussianMixture._trusted((counts + 1.0) / (N + M), means, covs)
 
 
+def predict_ensemble(ensemble: Ensemble, dynamics, *, u=None, rng=None) -> Ensemble:
+    r"""Each member through the dynamics: :math:`x_j' = f(x_j) + w_j`, :math:`w_j \sim \mathcal N(0, Q)`.
+
+    The weights are kept.  The members go through the dynamics' batch map
+    (``dynamics.f`` on the (N, n) stack: one vectorized call); process noise
+    is drawn only when :math:`Q \ne 0`, from ``rng``.
+
+    Raises
+    ------
+    ValueError
+        On a dimension mismatch, or dynamics that are not finite at a member.
+    FloatingPointError
+        If the propagated members overflow float64.
+    """
+    _check_dynamics(ensemble, dynamics)
+    X = _flow(dynamics, u)(ensemble.members)
+    Q = dynamics.Q
+    if np.any(Q):
+        noise = check_rng(rng).standard_normal(X.shape) @ psd_factor(Q).T
+        X = X + noise
+    return Ensemble._wrap(X, None if ensemble.uniform else np.array(ensemble.weights))
+
+
 def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_params: dict | None = None,
             **monte_carlo):
     r"""Predicted belief :math:`p(x') = \int p(x' \mid x)\, p(x)\, dx` (see the module docstring).
 
     Parameters
     ----------
-    belief : Gaussian or GaussianMixture
+    belief : Gaussian, GaussianMixture or Ensemble
+        An :class:`~wasserstein_est.types.ensemble.Ensemble` moves member by
+        member (:func:`predict_ensemble`; ``method`` must be None, ``rng``
+        draws the process noise).
     dynamics : LinearDynamics or NonlinearDynamics
     method : {"exact", "first-order", "unscented", "monte-carlo"}, optional
         Default: ``"exact"`` for :class:`LinearDynamics`, ``"unscented"``
@@ -295,7 +322,7 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
     u : array-like (k,), optional
         Control input of linear dynamics with ``B``.
     unscented_params : dict, optional
-        Keyword options of :func:`~wasserstein_est.unscented.unscented_transform`
+        Keyword options of :func:`~wasserstein_est.models.unscented.unscented_transform`
         (sigma-point parameters) for ``"unscented"``.
     **monte_carlo
         For ``"monte-carlo"``: ``n_samples``, ``n_components``, ``rng`` and
@@ -328,6 +355,11 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
     array([[2.1, 1. ],
            [1. , 1.1]])
     """
+    if isinstance(belief, Ensemble):
+        if method is not None or unscented_params is not None or set(monte_carlo) - {"rng"}:
+            raise ValueError("an Ensemble belief is predicted member by member: pass no method or options "
+                             "but rng (the process noise's random stream)")
+        return predict_ensemble(belief, dynamics, u=u, rng=monte_carlo.get("rng"))
     means, covs = _components(belief)
     _check_dynamics(belief, dynamics)
     if method is None:

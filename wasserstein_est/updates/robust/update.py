@@ -39,9 +39,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from ..distributions import Gaussian
+from ...types.gaussian import Gaussian
 from ..kalman import _check_pair, kalman_step
-from ..linalg import symmetric_part
+from ...linalg import symmetric_part
 from .frank_wolfe import DEFAULT_MAX_ITER, DEFAULT_TOL, check_nonnegative, wdr_frank_wolfe
 
 METHODS = ("frank-wolfe", "sdp")
@@ -108,7 +108,7 @@ def wdr_update(
     rho : float
         W2 radius of the ambiguity set around the nominal joint of (x, y).
     method : {"frank-wolfe", "sdp"}
-        :func:`~wasserstein_est.robust.frank_wolfe.wdr_frank_wolfe` (NumPy) or
+        :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe` (NumPy) or
         :func:`~wasserstein_est.programs.wdr_sdp.solve_wdr_sdp` (cvxpy).
     tol, max_iter, step
         Frank-Wolfe options.
@@ -157,7 +157,7 @@ def wdr_update(
         G, cov, status = res.G, res.posterior_cov, res.status
         extras = {"S": res.S, "objective": res.objective, "gap": res.gap, "iterations": res.iterations}
     else:
-        from ..programs.wdr_sdp import solve_wdr_sdp
+        from ...programs.wdr_sdp import solve_wdr_sdp
 
         res = solve_wdr_sdp(mu, Sigma, n, rho_f, solver=solver)
         G, status = res.G, res.status

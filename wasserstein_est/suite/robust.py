@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ProblemFileError
-from .frank_wolfe import check_wdr_inputs
+from ..updates.robust.frank_wolfe import check_wdr_inputs
 
 SCHEMA = "wasserstein_est.robust_problem/1"
 _KEYS = {"schema", "name", "description", "mu", "Sigma", "n", "rho", "reference", "tags"}
@@ -24,7 +24,7 @@ _REQUIRED = _KEYS - {"tags"}
 _REF_KEYS = {"objective_lower", "objective_upper", "method"}
 #: The robust instances in a source checkout (the repository's ``problems/robust/``).
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "problems" / "robust"
-#: Subfolder of the installed problem suite (:func:`wasserstein_est.problems.installed_suite`) holding them.
+#: Subfolder of the installed problem suite (:func:`wasserstein_est.suite.problems.installed_suite`) holding them.
 SUBFOLDER = "robust"
 
 
@@ -47,7 +47,7 @@ def installed_robust_suite() -> Path:
     ProblemFileError
         If the installed suite or its ``robust/`` folder is missing (a broken installation).
     """
-    from ..problems import installed_suite
+    from .problems import installed_suite
 
     d = Path(str(installed_suite())) / SUBFOLDER
     if not d.is_dir():

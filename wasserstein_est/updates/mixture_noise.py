@@ -10,7 +10,7 @@ gives an exact :math:`M K`-component posterior for a linear sensor: component
 .. math:: \lambda_{ik}^+ \propto \lambda_i \pi_k\, \mathcal N(y;\ C x_i + m_k,\ C P_i C^T + R + R_k).
 
 A nonlinear sensor is linearized per prior component first.  The count is
-then capped by :func:`~wasserstein_est.reduction.reduce_mixture`, whose cost
+then capped by :func:`~wasserstein_est.updates.reduction.reduce_mixture`, whose cost
 in mixture-W2 is reported.
 """
 
@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distributions import GaussianMixture
+from ..types.gaussian import GaussianMixture
 from .gsf import _check_mixture_pair, bayes_log_weights
 from .kalman import check_linearization, linear_update_batch
-from .nonlinear import component_models, innovation_residual, per_component
+from ..models.nonlinear import component_models, innovation_residual, per_component
 from .reduction import reduce_mixture
 
 
@@ -65,7 +65,7 @@ def mixture_noise_update(
     prune_below : float
         Weight below which components are dropped before merging.
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
 
     Returns
     -------

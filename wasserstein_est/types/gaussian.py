@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import logsumexp
 
-from ._validation import as_means, as_square, as_vector, check_array, check_covariance, check_rng, check_weights, freeze
-from .linalg import chol_logdet, cholesky_or_raise, psd_factor
+from .._validation import as_means, as_square, as_vector, check_array, check_covariance, check_rng, check_weights, freeze
+from ..linalg import chol_logdet, cholesky_or_raise, psd_factor
 
 _LOG_2PI = np.log(2.0 * np.pi)
 

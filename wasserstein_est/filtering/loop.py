@@ -1,4 +1,4 @@
-r"""A whole trajectory: :func:`run_filter` alternates :func:`~wasserstein_est.prediction.predict` and an update.
+r"""A whole trajectory: :func:`run_filter` alternates :func:`~wasserstein_est.filtering.prediction.predict` and an update.
 
 For measurements :math:`y_0, \dots, y_{T-1}` the loop is (FilterPy's
 ``batch_filter`` order; ``update_first=True`` swaps the two lines)
@@ -39,22 +39,27 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import check_rng, freeze
-from .distributions import Gaussian, GaussianMixture
-from .dynamics import LinearDynamics, NonlinearDynamics
-from .gsf import gsf_step
-from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
+from .._validation import check_rng, freeze
+from ..types.ensemble import Ensemble
+from ..types.gaussian import Gaussian, GaussianMixture
+from ..models.dynamics import LinearDynamics, NonlinearDynamics
+from ..updates.gsf import gsf_step
+from ..updates.kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
                      kalman_step)
-from .measurement import LinearMeasurement
-from .nonlinear import NonlinearMeasurement
+from ..models.measurement import LinearMeasurement
+from ..models.nonlinear import NonlinearMeasurement
 from .prediction import predict
-from .robust.update import kl_robust_update, wdr_update
-from .w2map import w2map_update
+from ..updates.robust.update import kl_robust_update, wdr_update
+from ..updates.ensemble.enkf import enkf_update
+from ..updates.ensemble.etpf import etpf_update
+from ..updates.ensemble.hybrid import hybrid_etpf_update
+from ..updates.ensemble.pf import pf_update
+from ..updates.w2map import w2map_update
 
 
 def _ngsf(prior, meas, y, **kwargs):
     """:func:`~wasserstein_est.programs.ngsf.ngsf_update`, imported on first use (it loads CasADi)."""
-    from .programs.ngsf import ngsf_update
+    from ..programs.ngsf import ngsf_update
 
     return ngsf_update(prior, meas, y, **kwargs)
 
@@ -67,14 +72,22 @@ UPDATES: dict[str, Callable] = {
     "wdr": wdr_update,  # Gaussian prior, rho=...; Wasserstein robust (WKF); .posterior, .status, nominal .log_likelihood
     "kl_robust": kl_robust_update,  # Gaussian prior, c=...; KL-robust (rkalman.m); .posterior, nominal .log_likelihood
     "w2map": w2map_update,  # W2-to-Dirac map fitted on joint samples (w2map.py); .posterior, .log_likelihood, .status
+    # ensemble updates (Ensemble prior; rng=... is one stream for the whole run)
+    "enkf": enkf_update,  # EnKF, variant="sqrt" (ETKF) or "pertobs", inflation, rotate, localization (LETKF)
+    "pf": pf_update,  # bootstrap PF: threshold (NER), regularization (reg)
+    "etpf": etpf_update,  # ensemble transform particle filter: method, epsilon, rejuvenation, second_order, localization
+    "hybrid_etpf": hybrid_etpf_update,  # ETPF with R/alpha then ETKF with R/(1-alpha)
 }
+
+#: The updates that take an Ensemble prior (and an ``rng`` keyword).
+ENSEMBLE_UPDATES = frozenset({enkf_update, pf_update, etpf_update, hybrid_etpf_update})
 
 
 @dataclass(frozen=True)
 class UpdateOutcome:
     """One update's result in the protocol's terms."""
 
-    posterior: Gaussian | GaussianMixture
+    posterior: Gaussian | GaussianMixture | Ensemble
     log_likelihood: float | None  #: log p(y | past), when the update defines it
     status: str | None  #: the solver's status, when the update has a solver
     result: object  #: what the update returned
@@ -110,12 +123,12 @@ def apply_update(update: Callable, prior, meas, y, **kwargs) -> UpdateOutcome:
         as ``.posterior``.
     """
     result = update(prior, meas, y, **kwargs)
-    if isinstance(result, (Gaussian, GaussianMixture)):
+    if isinstance(result, (Gaussian, GaussianMixture, Ensemble)):
         return UpdateOutcome(result, None, None, result)
     post = getattr(result, "posterior", None)
-    if not isinstance(post, (Gaussian, GaussianMixture)):
-        raise ValueError(f"update must return a Gaussian, a GaussianMixture or an object whose .posterior is one; "
-                         f"got {type(result).__name__}")
+    if not isinstance(post, (Gaussian, GaussianMixture, Ensemble)):
+        raise ValueError(f"update must return a Gaussian, a GaussianMixture, an Ensemble or an object whose "
+                         f".posterior is one; got {type(result).__name__}")
     ll = getattr(result, "log_likelihood", None)
     status = getattr(result, "status", None)
     return UpdateOutcome(post, None if ll is None else float(ll), None if status is None else str(status), result)
@@ -212,17 +225,21 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         p(x_k \mid y_{<k}) = \textstyle\int p(x_k \mid x_{k-1})\, p(x_{k-1} \mid y_{<k})\, dx_{k-1},
         \qquad p(x_k \mid y_{\le k}) = \mathcal U\big(p(x_k \mid y_{<k}), y_k\big),
 
-    the prediction by :func:`~wasserstein_est.prediction.predict` and the update
+    the prediction by :func:`~wasserstein_est.filtering.prediction.predict` and the update
     :math:`\mathcal U` by ``update``; the log-likelihood is
     :math:`\sum_k \log p(y_k \mid y_{<k})` over the measured steps.
 
     Parameters
     ----------
-    belief : Gaussian, GaussianMixture, GaussianTrials or MixtureTrials
+    belief : Gaussian, GaussianMixture, Ensemble, GaussianTrials or MixtureTrials
         The belief before step 0 (before its prediction; with
-        ``update_first=True``, the prior of the first update).  Stacked
-        trials (:mod:`wasserstein_est.trials`) run
-        :func:`~wasserstein_est.trials.run_filter_trials` and return its
+        ``update_first=True``, the prior of the first update).  An
+        :class:`~wasserstein_est.types.ensemble.Ensemble` is predicted member by
+        member and goes with the ensemble updates (``"enkf"``, ``"pf"``,
+        ``"etpf"``, ``"hybrid_etpf"``); pass ``rng=`` (one stream for the run)
+        and ``predict_options={"rng": ...}`` for process noise.  Stacked
+        trials (:mod:`wasserstein_est.filtering.trials`) run
+        :func:`~wasserstein_est.filtering.trials.run_filter_trials` and return its
         ``TrialsRun``.
     dynamics : LinearDynamics, NonlinearDynamics, a sequence of T of them, or a callable k -> one
         Step k predicts with ``dynamics[k]`` (time-varying F and Q).  With
@@ -234,10 +251,11 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         ``None`` or an all-NaN row means no measurement at that step.
     update : str or callable
         A name in :data:`UPDATES` (``"kalman"``, ``"gsf"``, ``"ngsf"``,
-        ``"w2map"``, ``"wdr"``, ``"kl_robust"``) or
+        ``"w2map"``, ``"wdr"``, ``"kl_robust"``; for ensembles ``"enkf"``,
+        ``"pf"``, ``"etpf"``, ``"hybrid_etpf"``) or
         any ``update(prior, meas, y, **kwargs)`` (the update protocol).
     predict_method : str, optional
-        ``method`` of :func:`~wasserstein_est.prediction.predict` (default:
+        ``method`` of :func:`~wasserstein_est.filtering.prediction.predict` (default:
         exact for linear, unscented for nonlinear dynamics).
     update_first : bool, default False
         Update with :math:`y_k` before predicting (the belief is then the
@@ -292,8 +310,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
             raise ValueError(f"a {type(belief).__name__} belief runs the batched path: update={wanted!r}, linear "
                              "dynamics and sensor, no controls, predict or update options")
         return run_filter_trials(belief, dynamics, meas, ys, update_first=update_first)
-    if not isinstance(belief, (Gaussian, GaussianMixture)):
-        raise ValueError(f"belief must be a Gaussian or a GaussianMixture; got {type(belief).__name__}")
+    if not isinstance(belief, (Gaussian, GaussianMixture, Ensemble)):
+        raise ValueError(f"belief must be a Gaussian, a GaussianMixture or an Ensemble; got {type(belief).__name__}")
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
     upd = resolve_update(update)
@@ -307,6 +325,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         if len(us) != T:
             raise ValueError(f"controls must have one row per step of ys ({T}); got {len(us)}")
     opts = _predict_options(predict_method, predict_options)
+    if upd in ENSEMBLE_UPDATES and "rng" in update_kwargs:
+        update_kwargs["rng"] = check_rng(update_kwargs["rng"])  # one stream for the whole run
     if (upd is kalman_step and type(belief) is Gaussian and type(dynamics) is LinearDynamics
             and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
             and belief.dim == dynamics.dim_state == meas.dim_state
@@ -359,7 +379,7 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
 
     The same recursion as the general loop, on arrays validated once: the
     prediction :math:`F x`, :math:`F P F^T + Q` inline and the update by the
-    LAPACK kernel of :func:`~wasserstein_est.kalman.kalman_step`.  Wherever
+    LAPACK kernel of :func:`~wasserstein_est.updates.kalman.kalman_step`.  Wherever
     the kernel declines (data outside its benign range) or a prediction is
     not finite, the step runs the general functions, which raise their own
     errors or return their guarded results; so the outcome equals the

@@ -9,7 +9,7 @@ is an expectation over the **joint** distribution of state and measurement,
 with :math:`n_0 \sim \mathcal N(0, R)` the sensor's own noise (``R = 0`` is
 allowed) and :math:`n_1` an optional Gaussian-mixture noise
 :math:`\sum_k \pi_k \mathcal N(m_k, R_k)`, represented as in
-:mod:`~wasserstein_est.mixture_noise` (a :class:`GaussianMixture` of dimension m).
+:mod:`~wasserstein_est.updates.mixture_noise` (a :class:`GaussianMixture` of dimension m).
 :func:`sample_joint` draws from it; :class:`GSFLogits` evaluates the
 Gaussian Sum Filter's unnormalized log weights
 :math:`\log\lambda_i^- + \log p_i(y)` at a batch of measurements, with
@@ -24,12 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from ._validation import check_rng
-from .distributions import Gaussian, GaussianMixture, _gaussian_logpdf
+from .._validation import check_rng
+from ..types.gaussian import Gaussian, GaussianMixture, _gaussian_logpdf
 from .gsf import _check_mixture_pair
 from .kalman import innovation_covariance
-from .linalg import psd_factor
-from .nonlinear import NonlinearMeasurement, component_models, per_component
+from ..linalg import psd_factor
+from ..models.nonlinear import NonlinearMeasurement, component_models, per_component
 
 
 def as_mixture(prior, name: str = "prior") -> GaussianMixture:

@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import check_array, check_weights
-from .distributions import Gaussian, GaussianMixture
-from .linalg import psd_sqrt
+from .._validation import check_array, check_weights
+from ..types.gaussian import Gaussian, GaussianMixture
+from ..linalg import psd_sqrt
 
 
 def power_of_two_scale(*magnitudes) -> float:

@@ -55,9 +55,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from ._validation import check_array, check_rng
-from .distributions import GaussianMixture
-from .errors import W2MapFallbackWarning
+from .._validation import check_array, check_rng
+from ..types.gaussian import GaussianMixture
+from ..errors import W2MapFallbackWarning
 from .joint_sampling import GSFLogits, as_mixture, check_sensor, draw_joint, sample_joint
 
 MAP_CLASSES = ("gsf", "affine", "joint")
@@ -267,7 +267,7 @@ def fit_w2_map(
     .. math:: \min_{T \in \mathcal T} \frac{1}{N_\text{train}} \sum_j \|x_j - T(y_j)\|^2
         + \rho\,\|\Theta\|_F^2,
 
-    with :math:`(x_j, y_j)` joint draws (:func:`~wasserstein_est.joint_sampling.sample_joint`)
+    with :math:`(x_j, y_j)` joint draws (:func:`~wasserstein_est.updates.joint_sampling.sample_joint`)
     and :math:`\Theta` the gain coefficients in scaled coordinates.
 
     Parameters
@@ -347,7 +347,7 @@ def fit_w2_map(
     K = W.shape[1]
     Phi = gain_features(W, Ys)
     if solver == "cvxpy":
-        from .programs.w2map_programs import gsf_class_program
+        from ..programs.w2map_programs import gsf_class_program
 
         coef, status = gsf_class_program(Phi, Xs, ridge)
         status = f"cvxpy: {status}"
@@ -357,7 +357,7 @@ def fit_w2_map(
     common = dict(n_train=Xt.shape[0], n_holdout=n_hold, ridge=float(ridge))
     fit = W2Map(map_class, a, B, 0.0, None, status, **common, logits=logits)
     if map_class == "joint":
-        from .programs.w2map_programs import fit_joint
+        from ..programs.w2map_programs import fit_joint
 
         res = fit_joint(Xs, Ys, W, logits(Yt), coef, ridge)
         if res.fallback:

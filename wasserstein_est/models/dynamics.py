@@ -6,10 +6,10 @@ applies the measurement update.  Two models, both immutable:
 
 :class:`LinearDynamics`
     :math:`x' = F x + B u + w`, :math:`w \sim \mathcal N(0, Q)`; predicted
-    exactly by :func:`~wasserstein_est.prediction.predict`.
+    exactly by :func:`~wasserstein_est.filtering.prediction.predict`.
 :class:`NonlinearDynamics`
     :math:`x' = f(x) + w`, :math:`w \sim \mathcal N(0, Q)`; ``f`` is traced
-    once with a CasADi symbol (as :class:`~wasserstein_est.nonlinear.NonlinearMeasurement`
+    once with a CasADi symbol (as :class:`~wasserstein_est.models.nonlinear.NonlinearMeasurement`
     traces ``g``), which gives the automatic Jacobian :math:`\partial f/\partial x`
     of the first-order (EKF) prediction and a compiled map over batches of
     points (sigma points, particles).
@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import check_array, check_covariance, freeze
-from .distributions import _Frozen
+from .._validation import check_array, check_covariance, freeze
+from ..types.gaussian import _Frozen
 from .nonlinear import _trace
 
 #: Relative tolerance of the check that a ``vectorized`` map agrees with ``f`` (round-off of a

@@ -19,14 +19,14 @@ formulas are those of the per-trial functions (the paper's eqs. (update),
 Guards.  A trial whose data leave the batched kernel's benign range (an
 innovation covariance that is not positive definite or needs rescaling, a
 result that is not finite, or -- for mixtures -- a measurement farther than
-:data:`~wasserstein_est.gsf.FAR_SIGMA` standard deviations from every component, where the
-weights need :func:`~wasserstein_est.kalman.relative_mahalanobis`) is
+:data:`~wasserstein_est.updates.gsf.FAR_SIGMA` standard deviations from every component, where the
+weights need :func:`~wasserstein_est.updates.kalman.relative_mahalanobis`) is
 recomputed by the per-trial function, which returns its guarded result or
 raises its documented error, prefixed with ``trial b:``.  So the batched
 results equal the per-trial loop to round-off.
 
 A row of measurements that is all NaN is a missing measurement (prediction
-only) for that trial, as in :func:`~wasserstein_est.filtering.run_filter`.
+only) for that trial, as in :func:`~wasserstein_est.filtering.loop.run_filter`.
 """
 
 from __future__ import annotations
@@ -35,13 +35,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validation import check_array, check_covariance, check_weights, freeze
-from .distributions import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
-from .dynamics import LinearDynamics
-from .gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from .kalman import _FAST_RANGE, joseph_covariance, kalman_step
-from .linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
-from .measurement import LinearMeasurement
+from .._validation import check_array, check_covariance, check_weights, freeze
+from ..types.gaussian import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
+from ..models.dynamics import LinearDynamics
+from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
+from ..updates.kalman import _FAST_RANGE, joseph_covariance, kalman_step
+from ..linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
+from ..models.measurement import LinearMeasurement
 from .prediction import predict
 
 
@@ -114,7 +114,7 @@ class GaussianTrials(_Frozen):
         return self._means.shape[1]
 
     def trial(self, b: int) -> Gaussian:
-        """Trial ``b`` as a :class:`~wasserstein_est.distributions.Gaussian`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.Gaussian`."""
         return Gaussian._trusted(self._means[b], self._covs[b])
 
     def __repr__(self) -> str:
@@ -204,7 +204,7 @@ class MixtureTrials(_Frozen):
         return self._means.shape[2]
 
     def trial(self, b: int) -> GaussianMixture:
-        """Trial ``b`` as a :class:`~wasserstein_est.distributions.GaussianMixture`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.GaussianMixture`."""
         return GaussianMixture._trusted(self._weights[b], self._means[b], self._covs[b])
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -439,7 +439,7 @@ def _retry(b: int, fn):
 
 
 def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Kalman update (:func:`~wasserstein_est.kalman.kalman_update`) of B trials at once.
+    r"""The Kalman update (:func:`~wasserstein_est.updates.kalman.kalman_update`) of B trials at once.
 
     .. math:: x_b^+ = x_b + K_b(y_b - C x_b), \quad
               P_b^+ = (I - K_b C) P_b (I - K_b C)^T + K_b R K_b^T, \quad
@@ -487,7 +487,7 @@ def _kalman_trials(means, covs, meas, Yv, measured, cache: dict | None = None) -
 
 
 def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.gsf.gsf_update`) of B trials at once.
+    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.updates.gsf.gsf_update`) of B trials at once.
 
     Every component of every trial gets its Kalman update; the weights are
     reweighted in the log domain per trial (the paper's eq. (lamu)):
@@ -546,7 +546,7 @@ def _gsf_trials(w, means, covs, meas, Yv, measured, cache: dict | None = None) -
 
 
 def predict_trials(belief, dynamics: LinearDynamics):
-    r"""The exact linear prediction (:func:`~wasserstein_est.prediction.predict`) of B trials at once.
+    r"""The exact linear prediction (:func:`~wasserstein_est.filtering.prediction.predict`) of B trials at once.
 
     .. math:: x_{bi}' = F x_{bi}, \qquad P_{bi}' = F P_{bi} F^T + Q, \quad \text{weights unchanged.}
 
@@ -605,7 +605,7 @@ class TrialsRun:
 
 def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement, ys, *,
                       update_first: bool = False) -> TrialsRun:
-    r""":func:`~wasserstein_est.filtering.run_filter` for B trials at once (Kalman or GSF).
+    r""":func:`~wasserstein_est.filtering.loop.run_filter` for B trials at once (Kalman or GSF).
 
     Each step predicts every trial with :func:`predict_trials` and updates
     with :func:`kalman_update_trials` (a :class:`GaussianTrials` belief) or
