@@ -10,6 +10,7 @@ STORIES = [
     "mixture_noise_reduction.py",
     "mixture_w2_plan.py",
     "run_filter_tracking.py",
+    "etpf_coupling.py",
     "robust_kalman.py",
     "duffing_small.py",
 ]

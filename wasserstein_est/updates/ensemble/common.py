@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
 from scipy.special import logsumexp
 
 from ..._validation import check_rng
@@ -78,8 +77,13 @@ def noise_factor(R: np.ndarray, scale: float = 1.0) -> np.ndarray:
 
 
 def whiten(L: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """Rows of D (N, m) mapped by L^{-1}: the innovations in units of the noise."""
-    return solve_triangular(L, D.T, lower=True, check_finite=False).T
+    """Rows of D (N, m) mapped by L^{-1}: the innovations in units of the noise.
+
+    NumPy's LAPACK solve on the small triangular factor: SciPy's ``solve_triangular``
+    (its own OpenBLAS) costs ~30 ms a call when its threads contend with other work on the
+    machine, against ~35 us here.
+    """
+    return np.linalg.solve(L, D.T).T
 
 
 def log_likelihoods(L: np.ndarray, Dw: np.ndarray) -> np.ndarray:

@@ -93,8 +93,6 @@ def sinkhorn_coupling(w: np.ndarray, M: np.ndarray, epsilon: float) -> tuple[np.
     N = w.shape[0]
     b = np.full(N, 1.0 / N)
     Ms = _scaled(M)
-    with np.errstate(divide="ignore"):
-        loga = np.log(w)
     pos = w > 0  # members with zero weight (underflow) take no mass: drop their rows
     a, Mp = w[pos] / w[pos].sum(), Ms[pos]
     eps_seq = [max(epsilon, 2.0 ** -k) for k in range(64)]
@@ -104,15 +102,15 @@ def sinkhorn_coupling(w: np.ndarray, M: np.ndarray, epsilon: float) -> tuple[np.
     err = np.inf
     for eps in eps_seq:
         warm = None if u is None else (u * prev / eps, v * prev / eps)
-        G, log = ot.bregman.sinkhorn_log(a, b, Mp, eps, numItermax=SINKHORN_MAX_ITER, stopThr=SINKHORN_TOL,
-                                         log=True, warn=False, warmstart=warm)
+        with np.errstate(over="ignore"):  # POT's marginal check may overflow on an early iterate; checked below
+            G, log = ot.bregman.sinkhorn_log(a, b, Mp, eps, numItermax=SINKHORN_MAX_ITER, stopThr=SINKHORN_TOL,
+                                             log=True, warn=False, warmstart=warm)
         u, v, prev = log["log_u"], log["log_v"], eps
         err = float(log["err"][-1]) if log["err"] else np.inf
     if not np.all(np.isfinite(G)):
         return None, "sinkhorn: not finite"
     T = np.zeros((N, N))
     T[pos] = G
-    del loga
     status = "ok" if err <= 10 * SINKHORN_TOL else f"sinkhorn: marginal error {err:.2g} after {SINKHORN_MAX_ITER} iterations"
     return T, status
 
