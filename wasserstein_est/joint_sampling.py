@@ -107,10 +107,19 @@ def draw_joint(prior: GaussianMixture, meas, n_samples: int, noise, gen: np.rand
     """:func:`sample_joint` on validated input, also returning the noise-free g(x_j) (N, m)."""
     X = prior.sample(n_samples, gen)
     G = predict_measurement(meas, X)
+    return X, _add_noise(meas, G, noise, gen), G
+
+
+def simulate_measurements(meas, X: np.ndarray, noise, gen: np.random.Generator) -> np.ndarray:
+    """Measurements y_j = g(x_j) + n_0j + n_1j (N, m) of given states X (N, n)."""
+    return _add_noise(meas, predict_measurement(meas, X), noise, gen)
+
+
+def _add_noise(meas, G, noise, gen):
     Y = G + gen.standard_normal(G.shape) @ psd_factor(meas.R).T
     if noise is not None:
-        Y = Y + noise.sample(X.shape[0], gen)
-    return X, Y, G
+        Y = Y + noise.sample(G.shape[0], gen)
+    return Y
 
 
 @dataclass(frozen=True)
@@ -162,3 +171,68 @@ class GSFLogits:
         ll = _gaussian_logpdf(Y, self.means, self.covs, "innovation covariance C_i P_i C_i^T + R_i")
         ll = logsumexp(ll.reshape(-1, M, K) + self.log_noise_weights, axis=2)
         return ll + self.log_prior
+
+
+@dataclass(frozen=True)
+class GSFMap:
+    r"""The GSF's own map :math:`T_\mathrm{GSF}(y) = \sum_i \lambda_i(y)\,(x_i + H_i (y - \hat y_i))` (eqs. (Hi), (lamu)).
+
+    Per component of the prior: :math:`\hat y_i = C_i x_i + b_i + \bar m` the
+    (linearized) predicted measurement, :math:`S_i = C_i P_i C_i^T + R_i + \bar R`
+    its covariance, :math:`H_i = P_i C_i^T S_i^{-1}` the gain and
+    :math:`P_i^+ = (I - H_i C_i) P_i (I - H_i C_i)^T + H_i (R_i + \bar R) H_i^T`
+    the posterior covariance (Joseph form), with :math:`(\bar m, \bar R)` the
+    moments of the optional mixture noise (zero without it).  The weights
+    :math:`\lambda_i(y)` are :class:`GSFLogits` (the exact mixture likelihood of
+    the noise).  It is the shrinkage target and the fallback of the fitted W2 maps.
+    """
+
+    means: np.ndarray  #: x_i, (M, n)
+    gains: np.ndarray  #: H_i, (M, n, m)
+    predicted: np.ndarray  #: yhat_i, (M, m)
+    post_covs: np.ndarray  #: P_i^+, (M, n, n)
+    logits: GSFLogits  #: lambda_i(y) up to normalization
+
+    @classmethod
+    def build(cls, prior: GaussianMixture, meas, noise=None, linearization: str = "unscented") -> "GSFMap":
+        """The GSF map of ``prior`` under ``meas`` (linearized per component) and ``noise``.
+
+        Raises
+        ------
+        ValueError
+            If an innovation covariance is not positive definite.
+        """
+        from .kalman import joseph_covariance
+
+        M = prior.n_components
+        C, R, offsets = component_models(prior.means, prior.covs, meas, linearization)
+        C, R = per_component(M, C, R)
+        pred = np.einsum("imn,in->im", C, prior.means)
+        if offsets is not None:
+            pred = pred + offsets
+        if noise is not None:
+            pred = pred + noise.mean
+            R = R + noise.cov
+        logits = GSFLogits.build(prior, meas, noise, linearization)  # checks S_i first, naming the component
+        S = innovation_covariance(prior.covs, C, R)
+        PCt = prior.covs @ np.swapaxes(C, 1, 2)  # (M, n, m)
+        gains = np.swapaxes(np.linalg.solve(S, np.swapaxes(PCt, 1, 2)), 1, 2)  # P C^T S^-1 (S symmetric)
+        post = joseph_covariance(prior.covs, gains, C, R)
+        return cls(prior.means, gains, pred, post, logits)
+
+    def weights(self, Y: np.ndarray) -> np.ndarray:
+        """Normalized GSF weights (T, M) at measurements Y (T, m)."""
+        ll = self.logits(Y)
+        return np.exp(ll - logsumexp(ll, axis=1, keepdims=True))
+
+    def __call__(self, Y: np.ndarray) -> np.ndarray:
+        """The GSF posterior means (T, n) at measurements Y (T, m)."""
+        comp = self.means[None] + np.einsum("inm,tim->tin", self.gains, Y[:, None, :] - self.predicted[None])
+        return np.einsum("ti,tin->tn", self.weights(Y), comp)
+
+    def covariance(self, Y: np.ndarray) -> np.ndarray:
+        r"""The GSF posterior covariances (T, n, n), moment-matched: :math:`\sum_i \lambda_i (P_i^+ + d_i d_i^T)`."""
+        W = self.weights(Y)
+        comp = self.means[None] + np.einsum("inm,tim->tin", self.gains, Y[:, None, :] - self.predicted[None])
+        d = comp - np.einsum("ti,tin->tn", W, comp)[:, None]
+        return np.einsum("ti,ink->tnk", W, self.post_covs) + np.einsum("ti,tin,tik->tnk", W, d, d)

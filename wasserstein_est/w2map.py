@@ -37,48 +37,116 @@ scalar (the RMS prior spread) and each :math:`y_k` by its own spread, and
 unscales after; the classes are invariant to these changes, so the fitted map
 does not depend on units.
 
-Default sample size
--------------------
-Least squares with :math:`p` coefficients per state coordinate over-fits by
-:math:`\approx p/N` of the residual variance (the held-out MSE exceeds the
-population optimum by that fraction), and the GSF-to-Bayes gaps this
-estimator is built to close are a few per cent (e.g. 5 % for the cubic sensor
-on the Duffing prior).  The default ``N = 200 p`` (at least 1000) keeps the
-sampling excess at 0.5 %, ten times below that gap.
+Fits that generalize
+--------------------
+The "gsf" and "affine" classes are fitted as ridge regressions **toward the
+GSF's own map** (:class:`~wasserstein_est.joint_sampling.GSFMap`; for
+"affine", the linearized Kalman map of the moment-matched prior), in the
+scaled coordinates below and with the per-component features centred at the
+predicted measurements :math:`\hat y_i`:
+
+.. math:: \min_\Theta \frac1N \sum_j \|x_j - \Theta^T\phi(y_j)\|^2
+    + \rho\,\|\Theta - \Theta_\mathrm{GSF}\|_F^2, \qquad
+    \phi(y) = [w_i(y)\,u(y - \hat y_i)]_i,
+
+with :math:`u(d) = [1, d]` (``degree=1``) or :math:`[1, d, d_k d_l]`
+(``degree=2``, a quadratic-in-y correction per component).  A component the
+data barely see keeps the GSF's gain; :math:`\rho = \infty` is the GSF map.
+``ridge="cv"`` (default) chooses :math:`\rho` from :data:`RIDGES` by
+:data:`N_FOLDS`-fold cross-validation; the cross-validated MSE at the chosen
+:math:`\rho` is reported as ``generalization_mse`` (out-of-fold predictions,
+each fold's own support and fallback).
+
+Sample size (``n_samples=None``): start at :func:`default_n_samples` and grow
+(a learning curve) while the estimated sampling excess, the cross-validated
+optimism :math:`(\mathrm{MSE}_\mathrm{cv} - \mathrm{MSE}_\mathrm{train})/(1 + K/(K-1))`
+(for least squares with :math:`p` coefficients the training MSE is low by
+:math:`p/N` and a fold fit high by :math:`p/(N(K-1)/K)` of the noise), exceeds
+:data:`EXCESS_TOL` of the cross-validated MSE, up to :data:`MAX_GROWTH` times
+the default.  Least squares over-fits by :math:`\approx p/N`; the default
+``N = 200 p`` keeps that at 0.5 %, ten times below the GSF-to-Bayes gaps this
+estimator is built to close (7.5 % on the cubic Duffing case).
+
+Outside the training support of :math:`y` (any coordinate beyond the
+training draws' range) the map does not extrapolate: it returns the GSF
+update there (:meth:`W2Map.outside_support`; counted in the results).
+
+A posterior that depends on y
+-----------------------------
+The conditional covariance map :math:`\Sigma(y) = \sum_i w_i(y)\,S_i`, with
+:math:`S_i` the :math:`w_i`-weighted covariance of the out-of-fold residuals
+:math:`r_j = x_j - T(y_j)`, shrunk toward the GSF's component posterior
+covariance :math:`P_i^+` with :data:`COV_PRIOR_COUNT` pseudo-draws, and its
+eigenvalues relative to :math:`P_i^+` floored at ``cov_floor``
+(:math:`S_i \succeq c\,P_i^+`).  :func:`w2map_update` transports draws by
+
+.. math:: x_j^+ = T(y^*) + L(y^*)\,\mathrm{clip}\big(L(y_j)^{-1} r_j\big),
+    \qquad L L^T = \Sigma,
+
+with the whitened residual's norm clipped at :func:`clip_norm` (the
+:math:`1 - 10^{-4}` quantile of a :math:`\chi_n` variable); the transported
+draws are the posterior's particles (no mixture is refitted to them).
 """
+
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
+from scipy.stats import chi2
 
 from ._validation import check_array, check_rng
-from .distributions import GaussianMixture
+from .distributions import Gaussian, GaussianMixture
 from .errors import W2MapFallbackWarning
-from .joint_sampling import GSFLogits, as_mixture, check_sensor, draw_joint, sample_joint
+from .joint_sampling import (GSFLogits, GSFMap, as_mixture, check_sensor, draw_joint, predict_measurement,
+                             simulate_measurements)
 
 MAP_CLASSES = ("gsf", "affine", "joint")
 SOLVERS = ("lstsq", "cvxpy")
 #: Samples per fitted coefficient of the default N (see the module docstring).
 SAMPLES_PER_COEFFICIENT = 200
 MIN_SAMPLES = 1000
+#: Candidate ridges of ``ridge="cv"`` (scaled coordinates); ``inf`` is the GSF map itself.
+RIDGES = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, np.inf)
+#: Folds of the cross-validation.
+N_FOLDS = 5
+#: The learning curve stops when the estimated sampling excess is below this fraction of the MSE.
+EXCESS_TOL = 0.01
+#: The learning curve's cap: at most this many times :func:`default_n_samples`.
+MAX_GROWTH = 8
+#: Default eigenvalue floor of the component covariances S_i relative to the GSF's P_i^+.
+COV_FLOOR = 0.05
+#: Pseudo-draws of the shrinkage of S_i toward P_i^+.
+COV_PRIOR_COUNT = 10.0
+#: Tail probability of the whitened-residual clip (see :func:`clip_norm`).
+CLIP_TAIL = 1e-4
 
 
-def n_coefficients(map_class: str, M: int, m: int) -> int:
-    r"""Fitted coefficients per state coordinate: gains :math:`M(1+m)`, plus :math:`M(1+m+m(m+1)/2)` weights for "joint"."""
+def feature_size(m: int, degree: int) -> int:
+    """Length of the per-component feature vector u(d): 1 + m (degree 1) or 1 + m + m(m+1)/2 (degree 2)."""
+    return 1 + m if degree == 1 else quadratic_size(m)
+
+
+def n_coefficients(map_class: str, M: int, m: int, degree: int = 1) -> int:
+    r"""Fitted coefficients per state coordinate: gains :math:`K\,|u|`, plus :math:`M(1+m+m(m+1)/2)` weights for "joint"."""
     K = 1 if map_class == "affine" else M
-    p = K * (1 + m)
+    p = K * feature_size(m, degree)
     if map_class == "joint":
         p += M * quadratic_size(m)
     return p
 
 
-def default_n_samples(map_class: str, M: int, m: int) -> int:
+def default_n_samples(map_class: str, M: int, m: int, degree: int = 1) -> int:
     """``max(MIN_SAMPLES, SAMPLES_PER_COEFFICIENT * n_coefficients)``, the documented default N."""
-    return max(MIN_SAMPLES, SAMPLES_PER_COEFFICIENT * n_coefficients(map_class, M, m))
+    return max(MIN_SAMPLES, SAMPLES_PER_COEFFICIENT * n_coefficients(map_class, M, m, degree))
+
+
+def clip_norm(n: int) -> float:
+    r"""Norm at which whitened residuals are clipped: :math:`\sqrt{F^{-1}_{\chi^2_n}(1 - 10^{-4})}` (4.29 for n = 2)."""
+    return float(np.sqrt(chi2.ppf(1.0 - CLIP_TAIL, n)))
 
 
 def quadratic_size(m: int) -> int:
@@ -90,6 +158,20 @@ def quadratic_features(Ys: np.ndarray) -> np.ndarray:
     """[1, y, y_k y_l (k <= l)] of scaled measurements Ys (T, m) -> (T, 1 + m + m(m+1)/2)."""
     k, l = np.triu_indices(Ys.shape[1])
     return np.hstack([np.ones((Ys.shape[0], 1)), Ys, Ys[:, k] * Ys[:, l]])
+
+
+def poly_features(D: np.ndarray, degree: int) -> np.ndarray:
+    """u(d) = [1, d] (degree 1) or [1, d, d_k d_l] (degree 2) of D (T, m)."""
+    if degree == 1:
+        return np.hstack([np.ones((D.shape[0], 1)), D])
+    return quadratic_features(D)
+
+
+def map_features(W: np.ndarray, Ys: np.ndarray, centres: np.ndarray, degree: int) -> np.ndarray:
+    r"""Features :math:`\phi(y) = [w_i(y)\,u(y_s - c_i)]_i` (T, K |u|) with centres c_i (K, m)."""
+    T, K = W.shape
+    U = poly_features((Ys[:, None, :] - centres[None]).reshape(T * K, -1), degree).reshape(T, K, -1)
+    return (W[:, :, None] * U).reshape(T, -1)
 
 
 @dataclass(frozen=True)
@@ -134,24 +216,32 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class W2Map:
-    r"""A fitted map :math:`T(y) = \sum_i w_i(y)\,(a_i + B_i y)`, evaluable at any ``y``.
+    r"""A fitted map :math:`T(y) = \sum_i w_i(y)\,\Theta_i^T u(y - \hat y_i)`, evaluable at any ``y``.
 
-    ``T(y)`` for y (m,) gives (n,); for a batch (T, m), (T, n).  Made by
-    :func:`fit_w2_map`; the attributes below are its fields.
+    ``T(y)`` for y (m,) gives (n,); for a batch (T, m), (T, n).  Outside the
+    training support of y it returns the GSF update (:meth:`outside_support`).
+    Made by :func:`fit_w2_map`; the attributes below are its fields.
     """
 
     map_class: str  #: "gsf", "affine" or "joint"
-    offsets: np.ndarray  #: a_i, (K, n)
-    gains: np.ndarray  #: B_i, (K, n, m)
+    coef: np.ndarray  #: Theta_i in scaled coordinates, (K, |u|, n)
+    centres: np.ndarray  #: scaled centres c_i of the features, (K, m) (zero for "joint")
+    degree: int  #: 1 or 2, the degree of u
+    scaling: _Scaling = field(repr=False)  #: the fit's coordinates
+    gsf: GSFMap = field(repr=False)  #: the GSF map: the fallback outside the support
+    support: tuple = field(repr=False)  #: (low, high), each (m,): the training draws' range of y
+    cond_covs: np.ndarray = field(repr=False)  #: S_i, (K, n, n), of the conditional covariance map
     train_mse: float  #: (1/N) sum ||x_j - T(y_j)||^2 over the training samples
-    holdout_mse: float | None  #: the same over the held-out samples; None when holdout = 0
+    generalization_mse: float | None  #: K-fold cross-validated MSE at the chosen ridge (None for "joint")
+    holdout_mse: float | None  #: the MSE over the held-out samples; None when holdout = 0
     status: str  #: "lstsq" / "cvxpy: optimal" / Ipopt's return status / "fallback to gsf class: ..."
     n_train: int  #: training draws
     n_holdout: int  #: held-out draws
-    ridge: float  #: the ridge penalty the map was fitted with
+    ridge: float  #: the ridge the map was fitted with (inf: the GSF map)
+    cv_fallback_fraction: float = 0.0  #: out-of-fold draws outside their fold's support (GSF used)
     fallback: bool = False  #: "joint" only: Ipopt failed and the GSF-class fit was returned
     iterations: int = 0  #: "joint" only: Ipopt iterations
-    warm_start_objective: float | None = None  #: "joint" only: training objective (state units squared; = MSE at ridge 0) at the warm start
+    warm_start_objective: float | None = None  #: "joint" only: training objective (state units squared) at the warm start
     objective: float | None = None  #: "joint" only: training objective at the returned map
     logits: object = field(default=None, repr=False)  #: y (T, m) -> unnormalized log weights (T, K)
 
@@ -166,7 +256,7 @@ class W2Map:
         return _softmax(self.logits(Y))
 
     def _points(self, y):
-        m = self.gains.shape[2]
+        m = self.centres.shape[1]
         Y = check_array(y, "y")
         single = Y.ndim <= 1
         if Y.ndim == 0 and m == 1:
@@ -176,76 +266,223 @@ class W2Map:
             raise ValueError(f"y must have shape ({m},) or (T, {m}); got {np.shape(y)}")
         return Y, single
 
+    def _fitted(self, Y):
+        Phi = map_features(self._weights(Y), self.scaling.y(Y), self.centres, self.degree)
+        return self.scaling.xc + self.scaling.xs * (Phi @ self.coef.reshape(Phi.shape[1], -1))
+
+    def _outside(self, Y):
+        low, high = self.support
+        return np.any((Y < low) | (Y > high), axis=1)
+
     def _evaluate(self, Y):
-        W = self._weights(Y)
-        comp = self.offsets[None] + np.einsum("knm,tm->tkn", self.gains, Y)
-        return np.einsum("tk,tkn->tn", W, comp)
+        out = self._outside(Y)
+        T = self._fitted(Y)
+        if np.any(out):
+            T[out] = self.gsf(Y[out])
+        return T
 
     def __call__(self, y) -> np.ndarray:
         Y, single = self._points(y)
         out = self._evaluate(Y)
         return out[0] if single else out
 
+    def outside_support(self, y) -> np.ndarray:
+        """(T,) bool: y outside the training draws' range in some coordinate (there T is the GSF update)."""
+        return self._outside(self._points(y)[0])
+
+    def covariance(self, y) -> np.ndarray:
+        r"""The conditional covariance map :math:`\Sigma(y) = \sum_i w_i(y) S_i`, (n, n) or (T, n, n).
+
+        Outside the support, the GSF's moment-matched posterior covariance.
+        """
+        Y, single = self._points(y)
+        S = np.einsum("tk,knl->tnl", self._weights(Y), self.cond_covs)
+        out = self._outside(Y)
+        if np.any(out):
+            S[out] = self.gsf.covariance(Y[out])
+        return S[0] if single else S
+
     def mse(self, X, Y) -> float:
         r""":math:`\frac1N\sum_j \|x_j - T(y_j)\|^2` over samples X (N, n), Y (N, m)."""
         return float(np.mean(np.sum((X - self._evaluate(Y)) ** 2, axis=1)))
 
+    @property
+    def gains(self) -> np.ndarray:
+        """B_i (K, n, m) of the degree-1 form T(y) = sum_i w_i(y) (a_i + B_i y)."""
+        self._check_affine_parts()
+        sc = self.scaling
+        return sc.xs * np.swapaxes(self.coef[:, 1:, :], 1, 2) / sc.ys
 
-def _unscale(coef: np.ndarray, K: int, m: int, sc: _Scaling):
-    """Scaled-coordinate coefficients (K (1+m), n) -> offsets a_i (K, n), gains B_i (K, n, m)."""
-    G = coef.reshape(K, 1 + m, -1)
-    a_s, B_s = G[:, 0, :], np.swapaxes(G[:, 1:, :], 1, 2)  # (K, n), (K, n, m)
-    B = sc.xs * B_s / sc.ys
-    a = sc.xc + sc.xs * (a_s - np.einsum("knm,m->kn", B_s, sc.yc / sc.ys))
-    return a, B
+    @property
+    def offsets(self) -> np.ndarray:
+        """a_i (K, n) of the degree-1 form T(y) = sum_i w_i(y) (a_i + B_i y)."""
+        self._check_affine_parts()
+        sc, B = self.scaling, self.gains
+        th0, th1 = self.coef[:, 0, :], self.coef[:, 1:, :]
+        return sc.xc + sc.xs * (th0 - np.einsum("kmn,km->kn", th1, self.centres)) - B @ sc.yc
+
+    def _check_affine_parts(self):
+        if self.degree != 1:
+            raise ValueError("a degree-2 map has no offsets/gains form; read .coef (scaled coordinates)")
+
+
+def lstsq_fit(Phi: np.ndarray, Xs: np.ndarray, ridge: float, target: np.ndarray | None = None) -> np.ndarray:
+    r"""Coefficients :math:`\Theta` minimizing :math:`\frac1N\|\Phi\Theta - X\|_F^2 + \rho\|\Theta - \Theta_0\|_F^2`.
+
+    Solved for :math:`\Theta - \Theta_0` by ``scipy.linalg.lstsq`` with the
+    columns of :math:`\Phi` scaled to unit RMS (an all-zero column keeps
+    :math:`\Theta_0`); :math:`\rho = \infty` returns :math:`\Theta_0`
+    (``target``, default zero).
+    """
+    N, p = Phi.shape
+    target = np.zeros((p, Xs.shape[1])) if target is None else target
+    if np.isinf(ridge):
+        return target.copy()
+    norm = np.sqrt(np.mean(Phi**2, axis=0))
+    norm = np.where(norm > 0, norm, 1.0)
+    A, B = Phi / norm, Xs - Phi @ target
+    if ridge > 0:
+        A = np.vstack([A, np.sqrt(N * ridge) * np.diag(1.0 / norm)])
+        B = np.vstack([B, np.zeros((p, Xs.shape[1]))])
+    coef = scipy.linalg.lstsq(A, B, lapack_driver="gelsd")[0]
+    return target + coef / norm[:, None]
 
 
 def gain_features(W: np.ndarray, Ys: np.ndarray) -> np.ndarray:
-    r"""Features :math:`\phi(y) = [w_i(y)\,[1, y_s]]_i` (T, K (1 + m)) of the least-squares fit."""
-    Y1 = np.hstack([np.ones((Ys.shape[0], 1)), Ys])
-    return (W[:, :, None] * Y1[:, None, :]).reshape(Ys.shape[0], -1)
+    r"""Uncentred features :math:`\phi(y) = [w_i(y)\,[1, y_s]]_i` (T, K (1 + m)) of the "joint" class."""
+    return map_features(W, Ys, np.zeros((W.shape[1], Ys.shape[1])), 1)
 
 
-def lstsq_fit(Phi: np.ndarray, Xs: np.ndarray, ridge: float) -> np.ndarray:
-    r"""Coefficients :math:`\Theta` minimizing :math:`\frac1N\|\Phi\Theta - X\|_F^2 + \rho\|\Theta\|_F^2`.
+@dataclass(frozen=True)
+class _Problem:
+    """The regression of one fit in scaled coordinates (see :func:`cross_validate`)."""
 
-    The columns of :math:`\Phi` are scaled to unit RMS before
-    ``scipy.linalg.lstsq`` (an all-zero column gets coefficient 0).
+    Phi: np.ndarray  #: features (N, p)
+    Xs: np.ndarray  #: scaled states (N, n)
+    target: np.ndarray  #: Theta_GSF (p, n)
+    fallback: np.ndarray  #: the GSF update at each draw, scaled (N, n)
+    Y: np.ndarray  #: measurements (N, m), for the folds' supports
+
+
+@dataclass(frozen=True)
+class CrossValidation:
+    """Outcome of :func:`cross_validate` (scaled coordinates)."""
+
+    ridge: float  #: the chosen ridge
+    mse: float  #: its cross-validated MSE (scaled units)
+    residuals: np.ndarray  #: out-of-fold residuals x_j - T_{-k}(y_j) at the chosen ridge (N, n)
+    fallback_fraction: float  #: out-of-fold draws outside their fold's training support
+    path: dict  #: ridge -> cross-validated MSE
+
+
+def _fold_solutions(G: np.ndarray, b: np.ndarray, ridges) -> list:
+    """(G + rho I)^-1 b for each rho (inf -> 0), from one eigendecomposition of the symmetric G."""
+    lam, V = np.linalg.eigh(G)
+    lam = np.maximum(lam, 0.0)
+    Vb = V.T @ b
+    return [np.zeros_like(b) if np.isinf(r) else V @ (Vb / (lam + r)[:, None]) for r in ridges]
+
+
+def cross_validate(prob: _Problem, ridges=RIDGES, n_folds: int = N_FOLDS) -> CrossValidation:
+    r"""K-fold cross-validation of the ridge toward :math:`\Theta_\mathrm{GSF}` (module docstring).
+
+    The folds are consecutive blocks of the (i.i.d.) draws.  Each fold's fit
+    solves the normal equations :math:`(\Phi^T\Phi/N + \rho I)\Delta = \Phi^T(X - \Phi\Theta_0)/N`
+    for every :math:`\rho` from one eigendecomposition; its out-of-fold points
+    outside the fold's training range of y get the GSF update, as the fitted map does.
     """
+    Phi, Xs = prob.Phi, prob.Xs
     N = Phi.shape[0]
-    norm = np.sqrt(np.mean(Phi**2, axis=0))
-    norm = np.where(norm > 0, norm, 1.0)
-    A, B = Phi / norm, Xs
-    if ridge > 0:
-        A = np.vstack([A, np.sqrt(N * ridge) * np.diag(1.0 / norm)])
-        B = np.vstack([Xs, np.zeros((Phi.shape[1], Xs.shape[1]))])
-    coef = scipy.linalg.lstsq(A, B, lapack_driver="gelsd")[0]
-    return coef / norm[:, None]
+    R0 = Xs - Phi @ prob.target
+    G_all, b_all = Phi.T @ Phi, Phi.T @ R0
+    folds = np.array_split(np.arange(N), n_folds)
+    lows = np.array([prob.Y[f].min(axis=0) for f in folds])
+    highs = np.array([prob.Y[f].max(axis=0) for f in folds])
+    pred = np.empty((len(ridges), *Xs.shape))
+    n_out = 0
+    for k, te in enumerate(folds):
+        others = np.arange(n_folds) != k
+        G = (G_all - Phi[te].T @ Phi[te]) / (N - te.size)
+        b = (b_all - Phi[te].T @ R0[te]) / (N - te.size)
+        out = np.any((prob.Y[te] < lows[others].min(axis=0)) | (prob.Y[te] > highs[others].max(axis=0)), axis=1)
+        n_out += int(out.sum())
+        for l, delta in enumerate(_fold_solutions(G, b, ridges)):
+            p = Phi[te] @ (prob.target + delta)
+            p[out] = prob.fallback[te][out]
+            pred[l, te] = p
+    mses = np.mean(np.sum((Xs[None] - pred) ** 2, axis=2), axis=1)
+    best = int(np.argmin(mses))
+    return CrossValidation(float(ridges[best]), float(mses[best]), Xs - pred[best], n_out / N,
+                           {float(r): float(v) for r, v in zip(ridges, mses)})
 
 
-def _check_options(map_class, n_samples, holdout, ridge, solver, M, m):
+def _check_options(map_class, n_samples, holdout, ridge, solver, degree, M, m):
     if map_class not in MAP_CLASSES:
         raise ValueError(f"map_class must be one of {', '.join(MAP_CLASSES)}; got {map_class!r}")
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; got {solver!r}")
     if solver == "cvxpy" and map_class == "joint":
         raise ValueError("solver='cvxpy' fits the convex classes 'gsf' and 'affine' only; map_class='joint' uses Ipopt")
+    if isinstance(degree, bool) or degree not in (1, 2):
+        raise ValueError(f"degree must be 1 or 2; got {degree!r}")
+    if map_class == "joint" and degree != 1:
+        raise ValueError("map_class='joint' fits degree-1 gains only; pass degree=1")
     if isinstance(holdout, bool) or not isinstance(holdout, (int, float)) or not 0 <= holdout < 1:
         raise ValueError(f"holdout must be a fraction in [0, 1); got {holdout!r}")
-    if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not np.isfinite(ridge) or ridge < 0:
-        raise ValueError(f"ridge must be a finite number >= 0; got {ridge!r}")
-    p = n_coefficients(map_class, M, m)
+    if not (isinstance(ridge, str) and ridge == "cv") and (
+            isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or np.isnan(ridge) or ridge < 0):
+        raise ValueError(f"ridge must be 'cv' or a number >= 0 (inf: the GSF map); got {ridge!r}")
+    if solver == "cvxpy" and not (isinstance(ridge, str) or np.isfinite(ridge)):
+        raise ValueError("solver='cvxpy' needs a finite ridge; ridge=inf is the GSF map (use solver='lstsq')")
+    p = n_coefficients(map_class, M, m, degree)
     if n_samples is None:
-        return default_n_samples(map_class, M, m)
+        return default_n_samples(map_class, M, m, degree)
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)):
         raise ValueError(f"n_samples must be None or a positive integer; got {n_samples!r}")
     n_train = int(n_samples) - int(round(holdout * n_samples))
-    if n_train < 2 * p:
+    if n_train < max(2 * p, 2 * N_FOLDS):
         raise ValueError(
             f"n_samples = {n_samples} leaves {n_train} training samples for {p} coefficients per state "
-            f"coordinate; pass at least {int(np.ceil(2 * p / (1 - holdout)))} (default: {default_n_samples(map_class, M, m)})"
+            f"coordinate; pass at least {int(np.ceil(2 * p / (1 - holdout)))} "
+            f"(default: {default_n_samples(map_class, M, m, degree)})"
         )
     return int(n_samples)
+
+
+def _moment_matched(prior: GaussianMixture) -> GaussianMixture:
+    return GaussianMixture._trusted(np.ones(1), prior.mean[None], prior.cov[None])
+
+
+def _target(gsf: GSFMap, sc: _Scaling):
+    """The GSF map's coefficients Theta_GSF (K, 1 + m, n) and centres c_i (K, m) in scaled coordinates."""
+    centres = sc.y(gsf.predicted)
+    th0 = sc.x(gsf.means)[:, None, :]
+    th1 = np.swapaxes(gsf.gains * sc.ys, 1, 2) / sc.xs  # (K, m, n)
+    return np.concatenate([th0, th1], axis=1), centres
+
+
+def _pad_degree(theta: np.ndarray, m: int, degree: int) -> np.ndarray:
+    """Degree-1 coefficients (K, 1 + m, n) padded with zero quadratic terms to (K, |u|, n)."""
+    extra = feature_size(m, degree) - (1 + m)
+    return np.concatenate([theta, np.zeros((theta.shape[0], extra, theta.shape[2]))], axis=1)
+
+
+def residual_covariances(W: np.ndarray, Rr: np.ndarray, post_covs: np.ndarray, floor: float) -> np.ndarray:
+    r"""Component covariances :math:`S_i` (K, n, n) of the conditional covariance map (module docstring).
+
+    .. math:: S_i = \frac{\sum_j w_{ij} r_j r_j^T + \nu P_i^+}{\sum_j w_{ij} + \nu},
+        \quad \text{then } S_i \leftarrow L_i\,\max(\Lambda, c)\,L_i^T
+
+    in the metric of :math:`P_i^+ = L_i L_i^T` (:math:`\nu` = :data:`COV_PRIOR_COUNT`,
+    :math:`c` = ``floor``), for weights W (N, K), residuals Rr (N, n).
+    """
+    num = np.einsum("jk,jn,jl->knl", W, Rr, Rr) + COV_PRIOR_COUNT * post_covs
+    S = num / (W.sum(axis=0) + COV_PRIOR_COUNT)[:, None, None]
+    L = np.linalg.cholesky(post_covs)
+    A = np.linalg.solve(L, np.swapaxes(np.linalg.solve(L, S), 1, 2))  # L^-1 S L^-T
+    lam, V = np.linalg.eigh(0.5 * (A + np.swapaxes(A, 1, 2)))
+    A = np.einsum("knl,kl,kml->knm", V, np.maximum(lam, floor), V)
+    return L @ A @ np.swapaxes(L, 1, 2)
 
 
 def fit_w2_map(
@@ -254,21 +491,25 @@ def fit_w2_map(
     *,
     map_class: str = "gsf",
     n_samples: int | None = None,
-    holdout: float = 0.2,
-    ridge: float = 0.0,
+    ridge="cv",
+    degree: int = 1,
+    holdout: float = 0.0,
     noise: GaussianMixture | None = None,
     rng=None,
     linearization: str = "unscented",
     solver: str = "lstsq",
     samples: tuple[np.ndarray, np.ndarray] | None = None,
+    cov_floor: float = COV_FLOOR,
 ) -> W2Map:
     r"""Fit the map minimizing the empirical W2-to-Dirac objective (aopt) over a map class.
 
     .. math:: \min_{T \in \mathcal T} \frac{1}{N_\text{train}} \sum_j \|x_j - T(y_j)\|^2
-        + \rho\,\|\Theta\|_F^2,
+        + \rho\,\|\Theta - \Theta_\mathrm{GSF}\|_F^2,
 
     with :math:`(x_j, y_j)` joint draws (:func:`~wasserstein_est.joint_sampling.sample_joint`)
-    and :math:`\Theta` the gain coefficients in scaled coordinates.
+    and :math:`\Theta` the coefficients in scaled coordinates (module docstring:
+    the ridge and N from the data, the GSF fallback outside the support, the
+    conditional covariance map).
 
     Parameters
     ----------
@@ -278,22 +519,31 @@ def fit_w2_map(
     map_class : {"gsf", "affine", "joint"}
         See the module docstring.
     n_samples : int, optional
-        Joint draws N (training plus held out); default :func:`default_n_samples`.
+        Joint draws N (training plus held out); default: the learning curve
+        from :func:`default_n_samples` up to :data:`MAX_GROWTH` times it.
+    ridge : "cv" or float
+        :math:`\rho \ge 0`, the pull toward the GSF map (``inf``: the GSF map);
+        ``"cv"`` (default) picks it from :data:`RIDGES` by K-fold cross-validation.
+        For "joint", the Ipopt phase penalizes :math:`\rho\|\Theta\|^2` (0 under "cv").
+    degree : {1, 2}
+        Degree of the per-component features in :math:`y - \hat y_i` ("gsf", "affine").
     holdout : float
-        Fraction of the draws held out to report ``holdout_mse``.
-    ridge : float
-        :math:`\rho \ge 0`, penalty on the coefficients of the whitened features.
+        Fraction of the draws held out to report ``holdout_mse`` (default 0:
+        the cross-validated ``generalization_mse`` is the estimate).
     noise : GaussianMixture, optional
         Additive Gaussian-mixture measurement noise of dimension m, on top of ``meas.R``.
     rng : None, int or numpy.random.Generator
     linearization : {"unscented", "first-order"}
-        How a nonlinear sensor is linearized for the GSF weights.
+        How a nonlinear sensor is linearized for the GSF weights and map.
     solver : {"lstsq", "cvxpy"}
         For "gsf"/"affine": ``scipy.linalg.lstsq`` (default) or the cvxpy
         program solved by Clarabel (the teaching form, slower).
     samples : (X, Y), optional
         Use these joint draws (N, n), (N, m) instead of drawing; ``n_samples``
         and ``rng`` are then ignored.
+    cov_floor : float
+        Eigenvalue floor of the component covariances relative to the GSF's
+        :math:`P_i^+` (module docstring), in (0, 1].
 
     Returns
     -------
@@ -304,7 +554,7 @@ def fit_w2_map(
     ValueError
         On an unknown ``map_class``/``solver``, ``n_samples`` too small for
         the class's coefficients, ``holdout`` outside [0, 1), a negative
-        ``ridge``, or mismatched prior/sensor/noise.
+        ``ridge``, a bad ``degree``/``cov_floor``, or mismatched prior/sensor/noise.
 
     Warns
     -----
@@ -327,58 +577,114 @@ def fit_w2_map(
     >>> fit(np.array([[0.3], [1.0]])).shape   # T(y) at a batch of measurements
     (2, 2)
     """
+    fit, _ = _fit(prior, meas, map_class=map_class, n_samples=n_samples, ridge=ridge, degree=degree,
+                  holdout=holdout, noise=noise, gen=None if samples is not None else check_rng(rng),
+                  linearization=linearization, solver=solver, samples=samples, cov_floor=cov_floor)
+    return fit
+
+
+def _check_floor(cov_floor):
+    if isinstance(cov_floor, bool) or not isinstance(cov_floor, (int, float)) or not 0 < cov_floor <= 1:
+        raise ValueError(f"cov_floor must be a number in (0, 1]; got {cov_floor!r}")
+
+
+def _fit(prior, meas, *, map_class, n_samples, ridge, degree, holdout, noise, gen, linearization, solver, samples,
+         cov_floor):
+    """:func:`fit_w2_map`, also returning the training draws (X, Y)."""
     prior = as_mixture(prior)
     noise = check_sensor(prior, meas, noise)
+    _check_floor(cov_floor)
     M, n, m = prior.n_components, prior.dim, meas.dim_meas
     if samples is None:
-        N = _check_options(map_class, n_samples, holdout, ridge, solver, M, m)
-        X, Y = sample_joint(prior, meas, N, noise=noise, rng=rng)
+        N = _check_options(map_class, n_samples, holdout, ridge, solver, degree, M, m)
+        X, Y, _ = draw_joint(prior, meas, N, noise, gen)
     else:
         X = check_array(samples[0], "samples[0]", shape=(None, n))
         Y = check_array(samples[1], "samples[1]", shape=(X.shape[0], m))
-        _check_options(map_class, X.shape[0], holdout, ridge, solver, M, m)
-    N = X.shape[0]
+        N = _check_options(map_class, X.shape[0], holdout, ridge, solver, degree, M, m)
     n_hold = int(round(holdout * N))
     Xt, Yt, Xh, Yh = X[: N - n_hold], Y[: N - n_hold], X[N - n_hold :], Y[N - n_hold :]
-    sc = _Scaling.of(Xt, Yt)
-    Ys, Xs = sc.y(Yt), sc.x(Xt)
-    logits = None if map_class == "affine" else GSFLogits.build(prior, meas, noise, linearization)
-    W = np.ones((Yt.shape[0], 1)) if logits is None else _softmax(logits(Yt))
+    gsf = GSFMap.build(prior, meas, noise, linearization)
+    target = GSFMap.build(_moment_matched(prior), meas, noise, linearization) if map_class == "affine" else gsf
+    cap = MAX_GROWTH * default_n_samples(map_class, M, m, degree)
+    while True:
+        sc = _Scaling.of(Xt, Yt)
+        W = np.ones((Yt.shape[0], 1)) if map_class == "affine" else gsf.weights(Yt)
+        theta0, centres = _target(target, sc)
+        theta0 = _pad_degree(theta0, m, degree)
+        Phi = map_features(W, sc.y(Yt), centres, degree)
+        prob = _Problem(Phi, sc.x(Xt), theta0.reshape(Phi.shape[1], n), sc.x(gsf(Yt)), Yt)
+        cv = cross_validate(prob, RIDGES if ridge == "cv" else (float(ridge),))
+        coef = _solve(prob, cv.ridge, solver)
+        train = float(np.mean(np.sum((prob.Xs - Phi @ coef) ** 2, axis=1)))
+        excess = (cv.mse - train) / (1.0 + N_FOLDS / (N_FOLDS - 1))
+        if samples is not None or n_samples is not None or excess <= EXCESS_TOL * cv.mse or Xt.shape[0] >= cap:
+            break
+        grow = int(min(cap, max(2 * Xt.shape[0], np.ceil(Xt.shape[0] * excess / (EXCESS_TOL * cv.mse)))))
+        Xn, Yn, _ = draw_joint(prior, meas, grow - Xt.shape[0], noise, gen)
+        Xt, Yt = np.vstack([Xt, Xn]), np.vstack([Yt, Yn])
+    status = "lstsq"
+    if solver == "cvxpy":
+        status = "cvxpy: optimal"  # _solve raised otherwise
     K = W.shape[1]
-    Phi = gain_features(W, Ys)
+    Rr = cv.residuals * sc.xs
+    post_covs = target.post_covs
+    logits = None if map_class == "affine" else gsf.logits
+    common = dict(scaling=sc, gsf=gsf, support=(Yt.min(axis=0), Yt.max(axis=0)), n_train=Xt.shape[0],
+                  n_holdout=n_hold, cv_fallback_fraction=cv.fallback_fraction)
+    fit = W2Map(map_class, coef.reshape(K, -1, n), centres, degree, cond_covs=residual_covariances(W, Rr, post_covs, cov_floor),
+                train_mse=0.0, generalization_mse=cv.mse * sc.xs**2, holdout_mse=None, status=status,
+                ridge=cv.ridge, logits=logits, **common)
+    if map_class == "joint":
+        fit = _fit_joint(fit, Xt, Yt, sc, W, gsf, 0.0 if ridge == "cv" else float(ridge), cov_floor)
+    return _with_mse(fit, Xt, Yt, Xh, Yh), (Xt, Yt)
+
+
+def _solve(prob: _Problem, ridge: float, solver: str) -> np.ndarray:
+    """The coefficients (p, n) at ``ridge`` by lstsq or the cvxpy program."""
     if solver == "cvxpy":
         from .programs.w2map_programs import gsf_class_program
 
-        coef, status = gsf_class_program(Phi, Xs, ridge)
-        status = f"cvxpy: {status}"
-    else:
-        coef, status = lstsq_fit(Phi, Xs, ridge), "lstsq"
-    a, B = _unscale(coef, K, m, sc)
-    common = dict(n_train=Xt.shape[0], n_holdout=n_hold, ridge=float(ridge))
-    fit = W2Map(map_class, a, B, 0.0, None, status, **common, logits=logits)
-    if map_class == "joint":
-        from .programs.w2map_programs import fit_joint
+        delta, _ = gsf_class_program(prob.Phi, prob.Xs - prob.Phi @ prob.target, ridge)
+        return prob.target + delta
+    return lstsq_fit(prob.Phi, prob.Xs, ridge, prob.target)
 
-        res = fit_joint(Xs, Ys, W, logits(Yt), coef, ridge)
-        if res.fallback:
-            warnings.warn(
-                f"joint W2 map: Ipopt failed with status {res.status!r}; returning the GSF-class fit",
-                W2MapFallbackWarning,
-                stacklevel=2,
-            )
-            extra = dict(status=f"fallback to gsf class: {res.status}", fallback=True)
-        else:
-            a, B = _unscale(res.coef, K, m, sc)
-            extra = dict(status=res.status, logits=_QuadraticLogits(res.W, sc))
-        fit = W2Map("joint", a, B, 0.0, None, **{**common, "logits": logits, **extra},
-                    iterations=res.iterations, warm_start_objective=res.warm_objective * sc.xs**2,
-                    objective=res.objective * sc.xs**2)
-    return _with_mse(fit, Xt, Yt, Xh, Yh)
+
+def _uncentred(coef: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Degree-1 coefficients (K, 1 + m, n) on u(y_s - c_i) -> on u(y_s): theta_0 - theta_1^T c_i."""
+    out = coef.copy()
+    out[:, 0, :] -= np.einsum("kmn,km->kn", coef[:, 1:, :], centres)
+    return out
+
+
+def _fit_joint(fit: W2Map, Xt, Yt, sc, W, gsf, ridge, cov_floor) -> W2Map:
+    """The "joint" class warm-started from the GSF-class ``fit`` (CasADi/Ipopt)."""
+    from .programs.w2map_programs import fit_joint
+
+    K, _, n = fit.coef.shape
+    Ys, Xs = sc.y(Yt), sc.x(Xt)
+    coef0 = _uncentred(fit.coef, fit.centres).reshape(-1, n)
+    res = fit_joint(Xs, Ys, W, gsf.logits(Yt), coef0, ridge)
+    zero = np.zeros_like(fit.centres)
+    if res.fallback:
+        warnings.warn(
+            f"joint W2 map: Ipopt failed with status {res.status!r}; returning the GSF-class fit",
+            W2MapFallbackWarning,
+            stacklevel=3,
+        )
+        extra = dict(status=f"fallback to gsf class: {res.status}", fallback=True)
+    else:
+        extra = dict(status=res.status, logits=_QuadraticLogits(res.W, sc), coef=res.coef.reshape(K, -1, n),
+                     centres=zero)
+    out = replace(fit, map_class="joint", generalization_mse=None, ridge=float(ridge), iterations=res.iterations,
+                  warm_start_objective=res.warm_objective * sc.xs**2, objective=res.objective * sc.xs**2, **extra)
+    if res.fallback:
+        return out
+    Wj = out._weights(Yt)
+    return replace(out, cond_covs=residual_covariances(Wj, Xt - out._fitted(Yt), gsf.post_covs, cov_floor))
 
 
 def _with_mse(fit: W2Map, Xt, Yt, Xh, Yh) -> W2Map:
-    from dataclasses import replace
-
     hold = fit.mse(Xh, Yh) if Xh.shape[0] else None
     return replace(fit, train_mse=fit.mse(Xt, Yt), holdout_mse=hold)
 
@@ -388,36 +694,31 @@ class W2MapResult:
     """Outcome of one :func:`w2map_update` (the attributes below are its fields)."""
 
     estimate: np.ndarray  #: T(y*), (n,)
-    posterior: GaussianMixture  #: mixture refitted (scikit-learn) to the transported particles
-    particles: np.ndarray  #: x_j + T(y*) - T(y_j), (N, n)
+    posterior: Gaussian  #: N(T(y*), Sigma(y*)): the conditional covariance map at y*
+    particles: np.ndarray  #: transported draws T(y*) + L(y*) clip(L(y_j)^-1 r_j), (N, n)
+    kernel_cov: np.ndarray  #: h^2 Sigma(y*) (Silverman's h), the kernel of the particles' density
     map: W2Map  #: the fitted map (evaluable at any y)
     train_mse: float  #: the map's training MSE, as :attr:`W2Map.train_mse`
+    generalization_mse: float | None  #: the map's cross-validated MSE, as :attr:`W2Map.generalization_mse`
     holdout_mse: float | None  #: the map's held-out MSE; None when holdout = 0
     status: str  #: the fit's status, as :attr:`W2Map.status`
     log_likelihood: float | None  #: Monte Carlo log p(y*) = log mean_j p(y* | x_j); None if the noise is singular
+    gsf_fallback: bool  #: y* is outside the training support: the estimate is the GSF update's
+    n_particle_fallbacks: int  #: transported draws whose y_j was outside the support (GSF residuals)
+    n_clipped: int  #: transported draws whose whitened residual was clipped at :func:`clip_norm`
 
     @property
     def fallback(self) -> bool:
+        """The "joint" fit fell back to the GSF class (Ipopt failed)."""
         return self.map.fallback
 
+    def log_score(self, x) -> float:
+        r""":math:`-\log \frac1N\sum_j \mathcal N(x;\ x_j^+, h^2\Sigma(y^*))`, the particles' kernel density at x (n,)."""
+        from scipy.special import logsumexp
 
-def fit_posterior_mixture(particles: np.ndarray, n_components: int, rng) -> GaussianMixture:
-    """Refit an ``n_components`` full-covariance mixture to particles (scikit-learn), on standardized data.
-
-    Standardizing first makes scikit-learn's absolute ``reg_covar`` (1e-6) relative to the spread.
-    """
-    from sklearn.exceptions import ConvergenceWarning
-    from sklearn.mixture import GaussianMixture as SkGaussianMixture
-
-    c, s = particles.mean(axis=0), particles.std(axis=0)
-    s = np.where(s > 0, s, 1.0)
-    gmm = SkGaussianMixture(n_components, covariance_type="full", reg_covar=1e-6,
-                            random_state=int(rng.integers(2**31 - 1)))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        gmm.fit((particles - c) / s)
-    covs = gmm.covariances_ * np.outer(s, s)
-    return GaussianMixture(gmm.weights_ / gmm.weights_.sum(), c + gmm.means_ * s, covs, symmetrize=True)
+        post = GaussianMixture._trusted(np.ones(1), np.zeros((1, self.estimate.size)), self.kernel_cov[None])
+        lp = post.logpdf(np.asarray(x, float) - self.particles)
+        return float(-(logsumexp(lp) - np.log(self.particles.shape[0])))
 
 
 def _log_evidence(meas, noise, G: np.ndarray, y: np.ndarray) -> float | None:
@@ -434,6 +735,24 @@ def _log_evidence(meas, noise, G: np.ndarray, y: np.ndarray) -> float | None:
     return float(np.logaddexp.reduce(lp) - np.log(G.shape[0]))
 
 
+def transport(fit: W2Map, X: np.ndarray, Y: np.ndarray, y: np.ndarray, clip: float):
+    r"""Draws moved to :math:`y^*`: :math:`T(y^*) + L(y^*)\,\mathrm{clip}(L(y_j)^{-1}(x_j - T(y_j)))`.
+
+    Returns the moved draws (N, n) and the number clipped (whitened norm above ``clip``).
+    """
+    L = np.linalg.cholesky(fit.covariance(Y))  # (N, n, n)
+    z = np.linalg.solve(L, (X - fit(Y))[:, :, None])[:, :, 0]
+    norm = np.linalg.norm(z, axis=1)
+    over = norm > clip
+    z[over] *= (clip / norm[over])[:, None]
+    return fit(y) + z @ np.linalg.cholesky(fit.covariance(y)).T, int(over.sum())
+
+
+def silverman_factor(N: int, n: int) -> float:
+    """Silverman's bandwidth factor (4 / (N (n + 2)))^(1 / (n + 4)) of a Gaussian kernel."""
+    return (4.0 / (N * (n + 2))) ** (1.0 / (n + 4))
+
+
 def w2map_update(
     prior,
     meas,
@@ -442,18 +761,23 @@ def w2map_update(
     map_class: str = "gsf",
     n_samples: int | None = None,
     rng=None,
-    n_components: int | None = None,
-    holdout: float = 0.2,
-    ridge: float = 0.0,
+    holdout: float = 0.0,
+    ridge="cv",
+    degree: int = 1,
     noise: GaussianMixture | None = None,
     linearization: str = "unscented",
+    particles: np.ndarray | None = None,
+    clip: float | None = None,
+    cov_floor: float = COV_FLOOR,
 ) -> W2MapResult:
     r"""Measurement update by the W2-to-Dirac map fitted to joint samples (see the module docstring).
 
-    The estimate is :math:`T(y^*)`; the posterior transports the joint
-    samples, :math:`x_j^+ = x_j + T(y^*) - T(y_j)` (for the affine class the
-    stochastic ensemble Kalman analysis), and refits an ``n_components``
-    mixture to them with scikit-learn.  Usable as ``update(prior, meas, y, **kw)``.
+    The estimate is :math:`T(y^*)`, the posterior :math:`\mathcal N(T(y^*), \Sigma(y^*))`
+    (the conditional covariance map), and the particles are draws transported to
+    :math:`y^*` by :math:`x_j^+ = T(y^*) + L(y^*)\,\mathrm{clip}(L(y_j)^{-1} r_j)`:
+    the fitting draws, or ``particles`` (prior draws, e.g. a filter's
+    propagated cloud) with simulated measurements.  Usable as
+    ``update(prior, meas, y, **kw)``.
 
     Parameters
     ----------
@@ -461,12 +785,14 @@ def w2map_update(
     meas : LinearMeasurement or NonlinearMeasurement
     y : array-like (m,)
         The measurement :math:`y^*`.
-    map_class, n_samples, holdout, ridge, noise, linearization
+    map_class, n_samples, holdout, ridge, degree, noise, linearization, cov_floor
         As in :func:`fit_w2_map`.
     rng : None, int or numpy.random.Generator
-        Draws the joint samples and seeds the mixture refit.
-    n_components : int, optional
-        Components of the refitted posterior; default the prior's M.
+        Draws the joint samples (and the measurements of ``particles``).
+    particles : ndarray (N, n), optional
+        Prior draws to transport instead of the fitting draws.
+    clip : float, optional
+        Norm of the whitened-residual clip; default :func:`clip_norm` (n).
 
     Returns
     -------
@@ -475,7 +801,7 @@ def w2map_update(
     Raises
     ------
     ValueError
-        As :func:`fit_w2_map`, and on a bad ``y`` or ``n_components``.
+        As :func:`fit_w2_map`, and on a bad ``y``, ``particles`` or ``clip``.
 
     Examples
     --------
@@ -490,20 +816,25 @@ def w2map_update(
     pm = as_mixture(prior)
     noise = check_sensor(pm, meas, noise)
     yv = meas.check_y(y)
-    if n_components is None:
-        n_components = pm.n_components
-    if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or n_components < 1:
-        raise ValueError(f"n_components must be None or a positive integer; got {n_components!r}")
+    n = pm.dim
+    clip = clip_norm(n) if clip is None else clip
+    if isinstance(clip, bool) or not isinstance(clip, (int, float)) or not clip > 0:
+        raise ValueError(f"clip must be None or a positive number; got {clip!r}")
+    if particles is not None:
+        particles = check_array(particles, "particles", shape=(None, n))
+        if particles.shape[0] < 2:
+            raise ValueError(f"particles must hold at least 2 draws; got {particles.shape[0]}")
     gen = check_rng(rng)
-    N = _check_options(map_class, n_samples, holdout, ridge, "lstsq", pm.n_components, meas.dim_meas)
-    if n_components > N:
-        raise ValueError(f"n_components ({n_components}) must not exceed n_samples ({N})")
-    X, Y, G = draw_joint(pm, meas, N, noise, gen)
-    fit = fit_w2_map(pm, meas, map_class=map_class, holdout=holdout, ridge=ridge, noise=noise,
-                     linearization=linearization, samples=(X, Y))
-    est = fit(yv)
-    particles = X + est - fit(Y)
-    post = fit_posterior_mixture(particles, int(n_components), gen)
-    return W2MapResult(est, post, particles, fit, fit.train_mse, fit.holdout_mse, fit.status,
-                       _log_evidence(meas, noise, G, yv))
-
+    fit, (X, Y) = _fit(pm, meas, map_class=map_class, n_samples=n_samples, ridge=ridge, degree=degree,
+                       holdout=holdout, noise=noise, gen=gen, linearization=linearization, solver="lstsq",
+                       samples=None, cov_floor=cov_floor)
+    G = predict_measurement(meas, X)
+    if particles is not None:
+        X = particles
+        Y = simulate_measurements(meas, X, noise, gen)
+    moved, n_clipped = transport(fit, X, Y, yv, clip)
+    Sigma = fit.covariance(yv)
+    h = silverman_factor(X.shape[0], n)
+    return W2MapResult(fit(yv), Gaussian(fit(yv), Sigma), moved, h**2 * Sigma, fit, fit.train_mse,
+                       fit.generalization_mse, fit.holdout_mse, fit.status, _log_evidence(meas, noise, G, yv),
+                       bool(fit.outside_support(yv)[0]), int(fit.outside_support(Y).sum()), n_clipped)

@@ -18,12 +18,17 @@ through the Duffing dynamics and updates it with the measurement:
 The dynamics are :func:`~.dynamics.duffing_dynamics`, a
 :class:`~wasserstein_est.dynamics.NonlinearDynamics`; the updates are the
 entries of :data:`~wasserstein_est.filtering.UPDATES`.
-- ``w2map``, ``enkf``, ``w2map_joint``: the same Monte Carlo prediction, then
-  the W2-to-Dirac map update (:func:`~wasserstein_est.w2map.w2map_update`,
-  ``UPDATES["w2map"]``) of class ``"gsf"``, ``"affine"`` (the stochastic
-  ensemble Kalman analysis: joint samples moved by the fitted affine map) and
-  ``"joint"`` (weights fitted too, CasADi/Ipopt); the transported samples are
-  refitted to a ``components``-mixture.  Under mixture noise they assume
+- ``w2map``, ``enkf``, ``w2map_joint``: particle filters whose update is the
+  W2-to-Dirac map (:func:`~wasserstein_est.w2map.w2map_update`) of class
+  ``"gsf"`` (degree 2: quadratic in y per component), ``"affine"`` (the
+  ensemble Kalman analysis with a y-dependent spread) and ``"joint"`` (weights
+  fitted too, CasADi/Ipopt).  The cloud is propagated through the flow, a
+  ``components``-mixture is fitted to it (the prior of the GSF weights, the
+  shrinkage target and the fallback), the map is fitted on fresh joint draws
+  from that mixture, and the propagated cloud itself is transported to the
+  measurement and carried to the next step (no mixture is refitted to the
+  posterior).  Their density (log score) is the kernel density of the cloud
+  with kernel :math:`h^2\Sigma(y^*)`.  Under mixture noise they assume
   Gaussian noise with the moment-matched covariance, like the GSF.
 - ``gsf_mix``: the GSF with the measurement noise modelled as a Gaussian
   mixture (:func:`~wasserstein_est.mixture_noise.mixture_noise_update`),
@@ -53,11 +58,13 @@ from ...mixture_noise import mixture_noise_update
 from ...nonlinear import NonlinearMeasurement
 from ... import prediction
 from ...prediction import predict, predict_monte_carlo
+from ...w2map import w2map_update
 from .dynamics import duffing_dynamics
 
 FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf", "gsf_mix", "w2map", "enkf", "w2map_joint")
-#: The map class of :func:`~wasserstein_est.w2map.w2map_update` behind each W2-map filter.
-W2MAP_CLASSES = {"w2map": "gsf", "enkf": "affine", "w2map_joint": "joint"}
+#: The options of :func:`~wasserstein_est.w2map.w2map_update` behind each W2-map filter.
+W2MAP_CLASSES = {"w2map": {"map_class": "gsf", "degree": 2}, "enkf": {"map_class": "affine", "degree": 1},
+                 "w2map_joint": {"map_class": "joint", "degree": 1}}
 
 
 class FilterFailure(RuntimeError):
@@ -100,10 +107,6 @@ def _ngsf_extras(r) -> dict:
 class MixtureCloudFilter:
     """The paper's loop: Monte Carlo prediction (sample, propagate, fit a mixture), then a mixture update.
 
-    The W2-map filters (``w2map``, ``enkf``, ``w2map_joint``) are this loop with the
-    update ``UPDATES["w2map"]`` of one map class, which also draws from the trial's
-    random stream (after the prediction).
-
     The prediction is :func:`~wasserstein_est.prediction.predict_monte_carlo` through
     :func:`~.dynamics.duffing_dynamics`, the update one of :data:`~wasserstein_est.filtering.UPDATES`
     (or the mixture-noise update for ``gsf_mix``): the same two calls as
@@ -115,12 +118,7 @@ class MixtureCloudFilter:
         self.name, self.meas, self.dynamics = name, meas, duffing_dynamics(dt, rk4_step)
         self.n_particles, self.n_components, self.em_init = n_particles, n_components, em_init
         self.belief = None
-        self.update_takes_rng = name in W2MAP_CLASSES
-        if name in W2MAP_CLASSES:
-            self.update = UPDATES["w2map"]
-            self.update_kwargs = {"map_class": W2MAP_CLASSES[name], "n_components": n_components,
-                                  "linearization": linearization}
-        elif name == "gsf":
+        if name == "gsf":
             self.update, self.update_kwargs = UPDATES["gsf"], {"linearization": linearization}
         elif name == "gsf_mix":
             self.update = partial(_mixture_noise, noise=noise, noiseless=noiseless, max_components=n_components)
@@ -144,13 +142,10 @@ class MixtureCloudFilter:
                 # the fallbacks are recorded in the extras
                 warnings.simplefilter("ignore", NGSFFallbackWarning)
                 warnings.simplefilter("ignore", W2MapFallbackWarning)
-                extra = {"rng": rng} if self.update_takes_rng else {}
-                out = apply_update(self.update, prior, self.meas, y, **extra, **self.update_kwargs)
+                out = apply_update(self.update, prior, self.meas, y, **self.update_kwargs)
         except (SolverFailedError, ValueError) as exc:  # e.g. a non-finite Jacobian, a singular innovation cov
             raise FilterFailure(f"{self.name} update failed: {exc}") from None
-        if self.update_takes_rng:
-            extras = {"w2map_status": out.status}
-        elif self.name == "gsf_mix":
+        if self.name == "gsf_mix":
             extras = {"reduction_w2": out.result.reduction_w2}
         elif self.name == "gsf":
             extras = {}
@@ -158,6 +153,46 @@ class MixtureCloudFilter:
             extras = _ngsf_extras(out.result)
         post = self.belief = out.posterior
         return Estimate(post.mean, post.cov, extras, time.perf_counter() - t0, belief=post)
+
+
+class W2MapParticleFilter:
+    """A cloud carried through the flow and moved to each measurement by the fitted W2 map (module docstring).
+
+    Per step: propagate the cloud, fit a ``components``-mixture to it (the map's
+    prior), then :func:`~wasserstein_est.w2map.w2map_update` with the cloud as
+    ``particles``; the transported cloud is the next step's.  The reported mean
+    is :math:`T(y^*)`, the covariance :math:`\Sigma(y^*)`.
+    """
+
+    def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, linearization="unscented"):
+        self.name, self.meas, self.dynamics = name, meas, duffing_dynamics(dt, rk4_step)
+        self.n, self.n_components = n_particles, n_components
+        self.update_kwargs = {**W2MAP_CLASSES[name], "linearization": linearization}
+        self.particles = None
+
+    def init(self, prior: Gaussian, rng: np.random.Generator) -> None:
+        self.particles = prior.sample(self.n, rng)
+
+    def step(self, y, rng: np.random.Generator) -> Estimate:
+        t0 = time.perf_counter()
+        x = self.dynamics.f(self.particles)
+        if not np.all(np.isfinite(x)):
+            raise FilterFailure(f"{self.name}: the propagated cloud is not finite")
+        prior = fit_mixture(x, self.n_components, int(rng.integers(2**31 - 1)))
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", W2MapFallbackWarning)  # recorded in the extras
+                res = w2map_update(prior, self.meas, y, rng=rng, particles=x, **self.update_kwargs)
+        except (SolverFailedError, ValueError) as exc:
+            raise FilterFailure(f"{self.name} update failed: {exc}") from None
+        self.particles = res.particles
+        extras = {"w2map_status": res.status, "w2map_ridge": res.map.ridge, "w2map_samples": res.map.n_train,
+                  "w2map_gsf_fallback": res.gsf_fallback, "w2map_particle_fallbacks": res.n_particle_fallbacks,
+                  "w2map_clipped": res.n_clipped, "w2map_generalization_mse": res.generalization_mse}
+        post = res.posterior
+        return Estimate(post.mean, post.cov, extras, time.perf_counter() - t0,
+                        belief=GaussianMixture._trusted(np.ones(1), post.mean[None], post.cov[None]),
+                        particles=res.particles, centers=res.particles, kernel_cov=res.kernel_cov)
 
 
 def _mixture_noise(prior, meas, y, *, noise, noiseless, max_components, linearization):
@@ -248,7 +283,9 @@ def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho
     ``gsf_mix``); ``noiseless`` the sensor with zero noise covariance (``gsf_mix``);
     ``em_init`` the ``init_params`` of the mixture filters' Monte Carlo prediction.
     """
-    if name in ("gsf", "ngsf", "ngsf_tr", "gsf_mix", *W2MAP_CLASSES):
+    if name in W2MAP_CLASSES:
+        return W2MapParticleFilter(name, meas, dt, rk4_step, n_particles, n_components, linearization)
+    if name in ("gsf", "ngsf", "ngsf_tr", "gsf_mix"):
         return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization,
                                   noise, noiseless, em_init)
     if name == "pf":
