@@ -73,12 +73,22 @@ update there (:meth:`W2Map.outside_support`; counted in the results).
 
 A posterior that depends on y
 -----------------------------
-The conditional covariance map :math:`\Sigma(y) = \sum_i w_i(y)\,S_i`, with
-:math:`S_i` the :math:`w_i`-weighted covariance of the out-of-fold residuals
-:math:`r_j = x_j - T(y_j)`, shrunk toward the GSF's component posterior
-covariance :math:`P_i^+` with :data:`COV_PRIOR_COUNT` pseudo-draws, and its
-eigenvalues relative to :math:`P_i^+` floored at ``cov_floor``
-(:math:`S_i \succeq c\,P_i^+`).  :func:`w2map_update` transports draws by
+The conditional covariance map :math:`\Sigma(y)` is the local covariance of the
+out-of-fold residuals :math:`r_j = x_j - T(y_j)` of the :math:`k` training
+draws nearest to :math:`y` (scaled coordinates; :math:`k = \max(30, \lceil\sqrt N\rceil)`),
+
+.. math:: \Sigma(y) = \frac1k \sum_{j \in \mathcal N_k(y)} r_j r_j^T,
+    \quad \text{then } \Sigma \leftarrow L\,\max(\Lambda, c)\,L^T,
+
+its eigenvalues relative to the GSF's moment-matched posterior covariance
+:math:`L L^T = P_\mathrm{GSF}(y)` floored at ``cov_floor`` :math:`c`; outside
+the support, :math:`P_\mathrm{GSF}(y)`.  (The per-component form
+:math:`\sum_i w_i(y) S_i`, :math:`S_i` the :math:`w_i`-weighted residual
+covariance, was measured first: on the cubic Duffing case its position
+standard deviation is 6.3 times the quadrature posterior's at :math:`y = 3`
+and 12 times at :math:`y = 8`, as constant over a component as the GSF's own
+covariance; the local form is within 30 % there.)  :func:`w2map_update`
+transports draws by
 
 .. math:: x_j^+ = T(y^*) + L(y^*)\,\mathrm{clip}\big(L(y_j)^{-1} r_j\big),
     \qquad L L^T = \Sigma,
@@ -117,10 +127,10 @@ N_FOLDS = 5
 EXCESS_TOL = 0.01
 #: The learning curve's cap: at most this many times :func:`default_n_samples`.
 MAX_GROWTH = 8
-#: Default eigenvalue floor of the component covariances S_i relative to the GSF's P_i^+.
-COV_FLOOR = 0.05
-#: Pseudo-draws of the shrinkage of S_i toward P_i^+.
-COV_PRIOR_COUNT = 10.0
+#: Default eigenvalue floor of the conditional covariance relative to the GSF's posterior covariance.
+COV_FLOOR = 1e-3
+#: Fewest neighbours of the local residual covariance (k = max(MIN_NEIGHBOURS, ceil(sqrt(N)))).
+MIN_NEIGHBOURS = 30
 #: Tail probability of the whitened-residual clip (see :func:`clip_norm`).
 CLIP_TAIL = 1e-4
 
@@ -230,7 +240,7 @@ class W2Map:
     scaling: _Scaling = field(repr=False)  #: the fit's coordinates
     gsf: GSFMap = field(repr=False)  #: the GSF map: the fallback outside the support
     support: tuple = field(repr=False)  #: (low, high), each (m,): the training draws' range of y
-    cond_covs: np.ndarray = field(repr=False)  #: S_i, (K, n, n), of the conditional covariance map
+    residuals: "LocalCovariance" = field(repr=False)  #: the conditional covariance map's residuals
     train_mse: float  #: (1/N) sum ||x_j - T(y_j)||^2 over the training samples
     generalization_mse: float | None  #: K-fold cross-validated MSE at the chosen ridge (None for "joint")
     holdout_mse: float | None  #: the MSE over the held-out samples; None when holdout = 0
@@ -291,15 +301,15 @@ class W2Map:
         return self._outside(self._points(y)[0])
 
     def covariance(self, y) -> np.ndarray:
-        r"""The conditional covariance map :math:`\Sigma(y) = \sum_i w_i(y) S_i`, (n, n) or (T, n, n).
+        r"""The conditional covariance map :math:`\Sigma(y)` (module docstring), (n, n) or (T, n, n).
 
         Outside the support, the GSF's moment-matched posterior covariance.
         """
         Y, single = self._points(y)
-        S = np.einsum("tk,knl->tnl", self._weights(Y), self.cond_covs)
+        P = self.gsf.covariance(Y)
+        S = self.residuals(self.scaling.y(Y), P)
         out = self._outside(Y)
-        if np.any(out):
-            S[out] = self.gsf.covariance(Y[out])
+        S[out] = P[out]
         return S[0] if single else S
 
     def mse(self, X, Y) -> float:
@@ -467,21 +477,36 @@ def _pad_degree(theta: np.ndarray, m: int, degree: int) -> np.ndarray:
     return np.concatenate([theta, np.zeros((theta.shape[0], extra, theta.shape[2]))], axis=1)
 
 
-def residual_covariances(W: np.ndarray, Rr: np.ndarray, post_covs: np.ndarray, floor: float) -> np.ndarray:
-    r"""Component covariances :math:`S_i` (K, n, n) of the conditional covariance map (module docstring).
+@dataclass(frozen=True)
+class LocalCovariance:
+    r"""Local residual covariance :math:`\Sigma(y)`: the mean of :math:`r_j r_j^T` over the k nearest y_j (module docstring)."""
 
-    .. math:: S_i = \frac{\sum_j w_{ij} r_j r_j^T + \nu P_i^+}{\sum_j w_{ij} + \nu},
-        \quad \text{then } S_i \leftarrow L_i\,\max(\Lambda, c)\,L_i^T
+    tree: object  #: scipy.spatial.cKDTree of the scaled training measurements
+    outer: np.ndarray  #: r_j r_j^T, (N, n, n)
+    k: int  #: neighbours
+    floor: float  #: eigenvalue floor relative to the GSF covariance
 
-    in the metric of :math:`P_i^+ = L_i L_i^T` (:math:`\nu` = :data:`COV_PRIOR_COUNT`,
-    :math:`c` = ``floor``), for weights W (N, K), residuals Rr (N, n).
-    """
-    num = np.einsum("jk,jn,jl->knl", W, Rr, Rr) + COV_PRIOR_COUNT * post_covs
-    S = num / (W.sum(axis=0) + COV_PRIOR_COUNT)[:, None, None]
-    L = np.linalg.cholesky(post_covs)
+    @classmethod
+    def build(cls, Ys: np.ndarray, Rr: np.ndarray, floor: float) -> "LocalCovariance":
+        """From scaled measurements Ys (N, m) and residuals Rr (N, n)."""
+        from scipy.spatial import cKDTree
+
+        k = min(Ys.shape[0], max(MIN_NEIGHBOURS, int(np.ceil(np.sqrt(Ys.shape[0])))))
+        return cls(cKDTree(Ys), np.einsum("jn,jl->jnl", Rr, Rr), k, float(floor))
+
+    def __call__(self, Ys: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Sigma at scaled measurements Ys (T, m), floored against the GSF covariances P (T, n, n)."""
+        _, idx = self.tree.query(Ys, k=self.k)
+        idx = np.asarray(idx).reshape(Ys.shape[0], self.k)
+        return floor_relative(self.outer[idx].mean(axis=1), P, self.floor)
+
+
+def floor_relative(S: np.ndarray, P: np.ndarray, floor: float) -> np.ndarray:
+    r""":math:`L\,\max(\Lambda, c)\,L^T` with :math:`L^{-1} S L^{-T} = V\Lambda V^T`, :math:`L L^T = P` (batched (T, n, n))."""
+    L = np.linalg.cholesky(P)
     A = np.linalg.solve(L, np.swapaxes(np.linalg.solve(L, S), 1, 2))  # L^-1 S L^-T
     lam, V = np.linalg.eigh(0.5 * (A + np.swapaxes(A, 1, 2)))
-    A = np.einsum("knl,kl,kml->knm", V, np.maximum(lam, floor), V)
+    A = np.einsum("tnl,tl,tml->tnm", V, np.maximum(lam, floor), V)
     return L @ A @ np.swapaxes(L, 1, 2)
 
 
@@ -542,8 +567,8 @@ def fit_w2_map(
         Use these joint draws (N, n), (N, m) instead of drawing; ``n_samples``
         and ``rng`` are then ignored.
     cov_floor : float
-        Eigenvalue floor of the component covariances relative to the GSF's
-        :math:`P_i^+` (module docstring), in (0, 1].
+        Eigenvalue floor of :math:`\Sigma(y)` relative to the GSF's posterior
+        covariance (module docstring), in (0, 1].
 
     Returns
     -------
@@ -628,11 +653,10 @@ def _fit(prior, meas, *, map_class, n_samples, ridge, degree, holdout, noise, ge
         status = "cvxpy: optimal"  # _solve raised otherwise
     K = W.shape[1]
     Rr = cv.residuals * sc.xs
-    post_covs = target.post_covs
     logits = None if map_class == "affine" else gsf.logits
     common = dict(scaling=sc, gsf=gsf, support=(Yt.min(axis=0), Yt.max(axis=0)), n_train=Xt.shape[0],
                   n_holdout=n_hold, cv_fallback_fraction=cv.fallback_fraction)
-    fit = W2Map(map_class, coef.reshape(K, -1, n), centres, degree, cond_covs=residual_covariances(W, Rr, post_covs, cov_floor),
+    fit = W2Map(map_class, coef.reshape(K, -1, n), centres, degree, residuals=LocalCovariance.build(sc.y(Yt), Rr, cov_floor),
                 train_mse=0.0, generalization_mse=cv.mse * sc.xs**2, holdout_mse=None, status=status,
                 ridge=cv.ridge, logits=logits, **common)
     if map_class == "joint":
@@ -680,8 +704,7 @@ def _fit_joint(fit: W2Map, Xt, Yt, sc, W, gsf, ridge, cov_floor) -> W2Map:
                   warm_start_objective=res.warm_objective * sc.xs**2, objective=res.objective * sc.xs**2, **extra)
     if res.fallback:
         return out
-    Wj = out._weights(Yt)
-    return replace(out, cond_covs=residual_covariances(Wj, Xt - out._fitted(Yt), gsf.post_covs, cov_floor))
+    return replace(out, residuals=LocalCovariance.build(Ys, Xt - out._fitted(Yt), cov_floor))
 
 
 def _with_mse(fit: W2Map, Xt, Yt, Xh, Yh) -> W2Map:

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .experiment import DuffingConfig, step_metrics, trial_streams
-from .filters import FILTER_NAMES, fit_mixture
+from .filters import FILTER_NAMES, W2MAP_CLASSES, fit_mixture
 from .scores import ENERGY_SAMPLES, paired_difference
 from ... import __version__
 from ...distributions import Gaussian
@@ -98,16 +98,23 @@ def summarize(records: list[dict], config: DuffingConfig) -> dict:
         if ref:
             f["mean_w2_to_reference"] = float(np.mean(ref))
         summary["filters"][name] = f
+    per_trial = per_trial_metrics(arrays)
     if "gsf" in config.filters:
-        per_trial = per_trial_metrics(arrays)
-        summary["paired_vs_gsf"] = {
-            "definition": "per trial: metric(filter) - metric(gsf) (RMSE over the steps; mean energy and log "
-                          "score); mean over the trials where both completed, 95% Student t interval",
-            "filters": {name: {key: paired_difference(per_trial[name][key], per_trial["gsf"][key])
-                               for key in ("rmse", "energy_score", "log_score")}
-                        for name in config.filters if name != "gsf"},
-        }
+        summary["paired_vs_gsf"] = _paired(per_trial, "gsf", config.filters)
+    if "pf" in config.filters and any(name in W2MAP_CLASSES for name in config.filters):
+        summary["paired_vs_pf"] = _paired(per_trial, "pf", config.filters)
     return summary
+
+
+def _paired(per_trial: dict, base: str, names) -> dict:
+    """Per trial metric(filter) - metric(base) for every other filter: mean and 95% t interval."""
+    return {
+        "definition": f"per trial: metric(filter) - metric({base}) (RMSE over the steps; mean energy and log "
+                      "score); mean over the trials where both completed, 95% Student t interval",
+        "filters": {name: {key: paired_difference(per_trial[name][key], per_trial[base][key])
+                           for key in ("rmse", "energy_score", "log_score")}
+                    for name in names if name != base},
+    }
 
 
 def _mean_of(rows, key):
@@ -123,12 +130,12 @@ def _ci(d: dict, fmt: str = "{:+.4f}") -> str:
     return f"{fmt.format(d['mean'])} [{fmt.format(d['ci_low'])}, {fmt.format(d['ci_high'])}]"
 
 
-def format_paired(summary: dict) -> str:
-    """The paired-difference table (each filter minus the GSF, mean and 95% CI over trials)."""
-    paired = summary.get("paired_vs_gsf")
+def format_paired(summary: dict, base: str = "gsf") -> str:
+    """The paired-difference table (each filter minus ``base``: the GSF or the PF, mean and 95% CI over trials)."""
+    paired = summary.get(f"paired_vs_{base}")
     if not paired:
         return ""
-    lines = [["filter - gsf", "dRMSE [95% CI]", "dEnergy score [95% CI]", "dLog score [95% CI]", "trials"]]
+    lines = [[f"filter - {base}", "dRMSE [95% CI]", "dEnergy score [95% CI]", "dLog score [95% CI]", "trials"]]
     for name, d in paired["filters"].items():
         lines.append([name, _ci(d["rmse"]), _ci(d["energy_score"]), _ci(d["log_score"], "{:+.3g}"),
                       str(d["rmse"]["n"])])
@@ -162,10 +169,11 @@ def format_summary(summary: dict) -> str:
                "mean W2^2 = E|X - x_true|^2 under the posterior"
                + ("; W2 to ref = mixture-W2 to the reference particle filter's fitted posterior" if with_ref else "")
                + f"; energy = energy score from {ENERGY_SAMPLES} samples, log score = -log p(x_true); lower is better)")
-    paired = format_paired(summary)
-    if paired:
-        txt += ["", f"Paired differences to the GSF over {summary['trials']} trial(s) "
-                "(negative = better than the GSF):", paired]
+    for base, label in (("gsf", "GSF"), ("pf", "PF")):
+        paired = format_paired(summary, base)
+        if paired:
+            txt += ["", f"Paired differences to the {label} over {summary['trials']} trial(s) "
+                    f"(negative = better than the {label}):", paired]
     return "\n".join(txt)
 
 
@@ -444,7 +452,7 @@ Written by `wasserstein-est duffing` (wasserstein_est {version}); see `config.js
 | `config.json` | the campaign's settings, number of trials and the package version (read back by `--resume`) |
 | `trials.jsonl` | one JSON line per finished trial: truth, measurements, every filter's per-step means and covariances |
 | `metrics.csv` | one row per trial, filter and step: `err_x1`, `err_x2`, `sq_err`, `nees`, `trace_P`, `w2sq_to_truth`, `std_x1`, `std_x2`, nGSF status and objective, `w2_to_reference`, `energy_score`, `log_score`, `seconds` |
-| `summary.json` | per filter over all trials and steps: RMSE, ANEES, percent of steps with ANEES in its 95% band, mean tr P, mean E|X - x|^2, mean energy and log score, ms per step, failures; `paired_vs_gsf`: each filter minus the GSF per trial, mean and 95% t interval |
+| `summary.json` | per filter over all trials and steps: RMSE, ANEES, percent of steps with ANEES in its 95% band, mean tr P, mean E|X - x|^2, mean energy and log score, ms per step, failures; `paired_vs_gsf`: each filter minus the GSF per trial, mean and 95% t interval; `paired_vs_pf` (with the PF and a W2-map filter): the same against the PF |
 | `fig1_clouds.png` | the paper's Fig. 1: initial and propagated cloud with the fitted mixture |
 | `fig2_position.png`, `fig3_velocity.png` | the paper's Figs. 2-3 for trial {first}: estimates, +-3 sigma and truth, one panel per filter, same y-scale |
 | `error_bands.png` | every trial: the spread of each filter's error against its own reported +-3 sigma |
