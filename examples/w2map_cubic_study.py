@@ -79,10 +79,12 @@ def gsf_means(Y, linearization):
 # %%
 # Fit the maps
 # ------------
-# ``fit_w2_map`` draws N joint samples, holds 20 % out, and solves the least-squares
-# problem of its class.  The "gsf" class is :math:`T(y) = \sum_i \lambda_i(y)\,
-# (\mu_i + K_i (y - \hat y_i))` with the GSF's weights :math:`\lambda_i(y)` and free
-# offsets and gains; the "affine" class is :math:`T(y) = a + K y`.
+# ``fit_w2_map`` draws N joint samples and solves the ridge regression of its class
+# toward the GSF's own map, the ridge chosen by 5-fold cross-validation (whose MSE is
+# the reported generalization MSE).  The "gsf" class is :math:`T(y) = \sum_i
+# \lambda_i(y)\,(\mu_i + K_i (y - \hat y_i))` with the GSF's weights :math:`\lambda_i(y)`
+# and free offsets and gains; the "affine" class is :math:`T(y) = a + K y`.  Outside the
+# range of the training measurements both return the GSF update.
 maps = {
     "w2map, gsf class": we.fit_w2_map(
         prior, meas, map_class="gsf", n_samples=n_train, rng=rng
@@ -96,7 +98,8 @@ if args.full:  # the joint class's Ipopt calls are O(N) each: only in the full s
         prior, meas, map_class="joint", n_samples=10000, rng=rng
     )
 for name, fit in maps.items():
-    print(f"{name}: held-out MSE {fit.holdout_mse:.4f}, status {fit.status}")
+    gen = "-" if fit.generalization_mse is None else f"{fit.generalization_mse:.4f}"
+    print(f"{name}: cross-validated MSE {gen}, ridge {fit.ridge:g}, status {fit.status}")
 
 # %%
 # The estimates against the measurement

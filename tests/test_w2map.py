@@ -51,9 +51,10 @@ def test_linear_sensor_mixture_prior_matches_the_gsf_within_sampling_error(map_c
     _, Y = sample_joint(prior, meas, 300, rng=2)
     d2 = np.mean(np.sum((fit(Y) - _gsf_means(prior, meas, Y)) ** 2, axis=1))
     # least squares with p coefficients per coordinate: E||T - T*||^2 ~ (p / N_train) * Bayes MSE;
-    # the held-out MSE estimates the Bayes MSE (here the GSF is exact); tolerance 4x
+    # the training MSE estimates the Bayes MSE (here the GSF is exact); tolerance 4x (the ridge toward
+    # the GSF map, which is exact here, only shrinks the gap)
     p = n_coefficients(map_class, prior.n_components, 1)
-    assert d2 < 4 * p / fit.n_train * fit.holdout_mse
+    assert d2 < 4 * p / fit.n_train * fit.train_mse
     if map_class == "joint":
         assert fit.objective <= fit.warm_start_objective
 
@@ -122,14 +123,15 @@ def test_update_result_and_evidence_against_the_gsf():
     res = we.w2map_update(prior, meas, y, n_samples=20000, rng=8)
     step = we.gsf_step(prior, meas, y)
     assert res.estimate.shape == (2,) and res.particles.shape == (20000, 2)
-    assert isinstance(res.posterior, we.GaussianMixture) and res.posterior.n_components == 3
+    assert isinstance(res.posterior, we.Gaussian) and not res.gsf_fallback
     np.testing.assert_allclose(res.estimate, res.map(y))
-    # transported particles have mean T(y*) exactly up to the mean residual of the fit
-    assert np.linalg.norm(res.particles.mean(axis=0) - res.estimate) < 0.05
+    np.testing.assert_allclose(res.posterior.mean, res.estimate)
+    np.testing.assert_allclose(res.posterior.cov, res.map.covariance(y))
+    # transported particles have mean T(y*) up to sampling (the whitened residuals average ~0): se ~ sd / sqrt(N)
+    sd = np.sqrt(np.diag(step.posterior.cov))
+    assert np.all(np.abs(res.particles.mean(axis=0) - res.estimate) < 5 * sd / np.sqrt(20000) + 0.01)
     # Monte Carlo log-evidence: relative se of a mean of likelihoods, a few per cent at N = 2e4
     assert res.log_likelihood == pytest.approx(step.log_likelihood, abs=0.05)
-    # the refitted posterior's mean is the particles' mean (EM preserves the sample mean)
-    np.testing.assert_allclose(res.posterior.mean, res.particles.mean(axis=0), atol=1e-3)
 
 
 def test_gsf_class_features_reproduce_the_gsf_map_exactly():
@@ -147,10 +149,16 @@ def test_gsf_class_features_reproduce_the_gsf_map_exactly():
     "kwargs, match",
     [
         ({"map_class": "kernel"}, "map_class must be one of gsf, affine, joint"),
-        ({"n_samples": 10}, "n_samples = 10 leaves 8 training samples for 6 coefficients"),
+        ({"n_samples": 10}, "n_samples = 10 leaves 10 training samples for 6 coefficients"),
+        ({"n_samples": 10, "holdout": 0.2}, "n_samples = 10 leaves 8 training samples for 6 coefficients"),
         ({"n_samples": 2.5}, "n_samples must be None or a positive integer"),
         ({"holdout": 1.0}, r"holdout must be a fraction in \[0, 1\)"),
-        ({"ridge": -1.0}, "ridge must be a finite number >= 0"),
+        ({"ridge": -1.0}, r"ridge must be 'cv' or a number >= 0 \(inf: the GSF map\); got -1.0"),
+        ({"ridge": "auto"}, "ridge must be 'cv' or a number >= 0"),
+        ({"degree": 3}, "degree must be 1 or 2; got 3"),
+        ({"map_class": "joint", "degree": 2}, "map_class='joint' fits degree-1 gains only"),
+        ({"cov_floor": 0.0}, r"cov_floor must be a number in \(0, 1\]; got 0.0"),
+        ({"solver": "cvxpy", "ridge": np.inf}, "solver='cvxpy' needs a finite ridge"),
         ({"solver": "scs"}, "solver must be one of lstsq, cvxpy"),
         ({"map_class": "joint", "solver": "cvxpy"}, "solver='cvxpy' fits the convex classes"),
         ({"noise": we.GaussianMixture([1.0], [[0.0, 0.0]], np.eye(2)[None])}, "noise has dimension 2 but the measurement has 1"),
@@ -166,8 +174,10 @@ def test_bad_update_inputs_raise():
     prior, meas = _mixture_2d(), we.LinearMeasurement([[1.0, 0.3]], [[0.1]])
     with pytest.raises(ValueError, match=r"y must have shape \(1,\)"):
         we.w2map_update(prior, meas, [0.1, 0.2], n_samples=2000)
-    with pytest.raises(ValueError, match="n_components must be None or a positive integer"):
-        we.w2map_update(prior, meas, [0.1], n_samples=2000, n_components=0)
+    with pytest.raises(ValueError, match="clip must be None or a positive number; got -1"):
+        we.w2map_update(prior, meas, [0.1], n_samples=2000, clip=-1)
+    with pytest.raises(ValueError, match="particles must hold at least 2 draws; got 1"):
+        we.w2map_update(prior, meas, [0.1], n_samples=2000, particles=np.zeros((1, 2)))
     with pytest.raises(ValueError, match="prior must be a Gaussian or GaussianMixture"):
         we.w2map_update("prior", meas, [0.1])
     fit = we.fit_w2_map(prior, meas, n_samples=2000, rng=0)
@@ -217,3 +227,116 @@ def test_joint_fit_falls_back_to_the_gsf_class_when_ipopt_fails(monkeypatch):
     np.testing.assert_allclose(fit(Y[:20]), ref(Y[:20]), rtol=1e-12, atol=1e-12)
     # a scalar y is accepted for m = 1 and gives one estimate
     assert fit(0.3).shape == (2,)
+
+
+def _cubic_duffing():
+    return we.load_problem(_duffing_path()).prior, we.NonlinearMeasurement(lambda x: x[0] ** 3, [[0.1]], 2)
+
+
+def _quadrature_posterior(prior, y, R, grid):
+    """Exact posterior mean and covariance of x = (x1, x2) under y = x1^3 + v by 1-D quadrature over x1.
+
+    Per component, x2 | x1 is Gaussian (mean linear in x1), so only x1 needs a grid.
+    """
+    lam, mu, P = prior.weights, prior.means, prior.covs
+    s1 = P[:, 0, 0]
+    lw = (np.log(lam)[:, None] - 0.5 * (grid[None] - mu[:, :1]) ** 2 / s1[:, None]
+          - 0.5 * np.log(2 * np.pi * s1)[:, None] - 0.5 * (y - grid[None] ** 3) ** 2 / R)
+    w = np.exp(lw - logsumexp(lw))
+    m2 = mu[:, 1:2] + (P[:, 1, 0] / s1)[:, None] * (grid[None] - mu[:, :1])
+    v2 = (P[:, 1, 1] - P[:, 1, 0] ** 2 / s1)[:, None]
+    e1, e2 = np.sum(w * grid[None]), np.sum(w * m2)
+    c11 = np.sum(w * grid[None] ** 2) - e1**2
+    c22 = np.sum(w * (v2 + m2**2)) - e2**2
+    c12 = np.sum(w * grid[None] * m2) - e1 * e2
+    return np.array([e1, e2]), np.array([[c11, c12], [c12, c22]])
+
+
+def test_conditional_covariance_against_a_quadrature_posterior():
+    prior, meas = _cubic_duffing()
+    fit = we.fit_w2_map(prior, meas, n_samples=20000, rng=3)
+    grid = np.linspace(-7.0, 7.0, 140001)  # spacing 1e-4, 270 points per posterior sd at y = 8
+    sds = {}
+    for y in (-3.0, 0.0, 1.0, 3.0):
+        _, V = _quadrature_posterior(prior, y, 0.1, grid)
+        ratio = np.sqrt(np.diag(fit.covariance([y])) / np.diag(V))
+        sds[y] = np.sqrt(V[0, 0])
+        # k = 142 neighbours: relative se of an sd ~ 1/sqrt(2k) = 6 %; plus the bias of a window in y;
+        # measured 0.88 to 1.19: tolerance 25 %
+        np.testing.assert_array_less(np.abs(ratio - 1.0), 0.25)
+    # the exact posterior's position sd falls 8.4x from y = 0 to y = 3; the map's follows
+    # (the pooled-residual posterior of earlier code had the same sd at every y)
+    assert sds[0.0] / sds[3.0] > 8
+    assert np.sqrt(fit.covariance([0.0])[0, 0] / fit.covariance([3.0])[0, 0]) > 6
+    # the transported particles carry that spread: sd(x1) at y = 3 within 25 % of the quadrature's
+    res = we.w2map_update(prior, meas, [3.0], n_samples=20000, rng=4)
+    assert np.std(res.particles[:, 0]) == pytest.approx(sds[3.0], rel=0.25)
+    assert res.n_clipped < 0.01 * res.particles.shape[0]
+
+
+def test_outside_the_support_the_map_is_the_gsf_update():
+    prior, meas = _cubic_duffing()
+    fit = we.fit_w2_map(prior, meas, n_samples=4000, rng=5)
+    low, high = fit.support
+    for y in (high + 0.5, low - 3.0, 10 * high):
+        assert fit.outside_support(y)[0]
+        ref = we.gsf_update(prior, meas, y)
+        np.testing.assert_allclose(fit(y), ref.mean, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(fit.covariance(y), ref.cov, rtol=1e-10, atol=1e-14)
+    inside = np.array([0.5 * (low + high)])
+    assert not fit.outside_support(inside)[0]
+    assert np.linalg.norm(fit(inside) - we.gsf_update(prior, meas, inside).mean) > 1e-3  # the fitted map there
+    res = we.w2map_update(prior, meas, 10 * high, n_samples=4000, rng=6)
+    assert res.gsf_fallback
+    np.testing.assert_allclose(res.estimate, we.gsf_update(prior, meas, 10 * high).mean, rtol=1e-10)
+    # particles whose simulated y is far outside (x1 = 10: y = 1000) are counted
+    far = np.tile([10.0, 0.0], (50, 1))
+    res = we.w2map_update(prior, meas, [0.3], n_samples=4000, rng=6, particles=far)
+    assert res.n_particle_fallbacks == 50 and not res.gsf_fallback
+
+
+@pytest.mark.parametrize("degree", [1, 2])
+def test_infinite_ridge_is_the_gsf_map(degree):
+    prior, meas = _cubic_duffing()
+    fit = we.fit_w2_map(prior, meas, n_samples=3000, ridge=np.inf, degree=degree, rng=7)
+    _, Y = sample_joint(prior, meas, 200, rng=8)
+    Y = Y[~fit.outside_support(Y)]
+    np.testing.assert_allclose(fit(Y), _gsf_means(prior, meas, Y), rtol=1e-9, atol=1e-9)
+
+
+def test_generalization_mse_against_a_fresh_test_mse():
+    prior, meas = _cubic_duffing()
+    X, Y = sample_joint(prior, meas, 20000, rng=10)
+    gsf = np.sum((X - _gsf_means(prior, meas, Y)) ** 2, axis=1)
+    for seed in (0, 1, 2):
+        fit = we.fit_w2_map(prior, meas, rng=seed)  # the defaults: ridge by CV, N by the learning curve
+        e = np.sum((X - fit(Y)) ** 2, axis=1)
+        # relative se of the 20k-draw test MSE ~1.5 %, of the 5-fold CV at N = 4000 ~3 %;
+        # measured over 30 seeds: gen / test in [0.91, 1.08]; tolerance 15 %
+        assert fit.generalization_mse == pytest.approx(e.mean(), rel=0.15)
+        assert _paired_below(e, gsf)  # and below the GSF by more than 3 paired standard errors
+
+
+def test_affine_transport_on_a_linear_gaussian_model_is_the_kalman_posterior():
+    prior = we.Gaussian([0.5, -1.0], [[1.0, 0.3], [0.3, 0.8]])
+    meas = we.LinearMeasurement([[1.0, 0.5]], [[0.2]])
+    y = [0.7]
+    ref = we.kalman_update(prior, meas, y)
+    res = we.w2map_update(prior, meas, y, map_class="affine", n_samples=20000, rng=11)
+    k = res.map.residuals.k
+    # Sigma(y*) is a mean of k outer products: relative se of a variance sqrt(2/k) (12 % at k = 142): 4 se
+    np.testing.assert_array_less(np.abs(np.diag(res.posterior.cov) / np.diag(ref.cov) - 1), 4 * np.sqrt(2 / k))
+    # the particles: mean and covariance of the transported draws within sampling error of the Kalman posterior
+    sd = np.sqrt(np.diag(ref.cov))
+    np.testing.assert_array_less(np.abs(res.particles.mean(axis=0) - ref.mean), 5 * sd / np.sqrt(20000) + 0.02 * sd)
+    np.testing.assert_array_less(np.abs(np.diag(np.cov(res.particles.T)) / np.diag(ref.cov) - 1), 4 * np.sqrt(2 / k))
+
+
+def test_cross_validation_chooses_a_ridge_from_the_grid_and_records_it():
+    prior, meas = _cubic_duffing()
+    fit = we.fit_w2_map(prior, meas, rng=12)
+    assert fit.ridge in we.w2map.RIDGES
+    assert fit.n_train >= we.w2map.default_n_samples("gsf", prior.n_components, 1)
+    assert fit.n_train <= we.w2map.MAX_GROWTH * we.w2map.default_n_samples("gsf", prior.n_components, 1)
+    fixed = we.fit_w2_map(prior, meas, rng=12, n_samples=3000, ridge=1e-3)
+    assert fixed.ridge == 1e-3 and fixed.n_train == 3000 and fixed.generalization_mse > 0

@@ -106,7 +106,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from ._validation import check_array, check_rng
 from .distributions import Gaussian, GaussianMixture
@@ -156,7 +156,7 @@ def default_n_samples(map_class: str, M: int, m: int, degree: int = 1) -> int:
 
 def clip_norm(n: int) -> float:
     r"""Norm at which whitened residuals are clipped: :math:`\sqrt{F^{-1}_{\chi^2_n}(1 - 10^{-4})}` (4.29 for n = 2)."""
-    return float(np.sqrt(chi2.ppf(1.0 - CLIP_TAIL, n)))
+    return float(np.sqrt(2.0 * gammaincinv(0.5 * n, 1.0 - CLIP_TAIL)))  # chi2.ppf(q, n) = 2 P^-1(n/2, q)
 
 
 def quadratic_size(m: int) -> int:
@@ -390,7 +390,15 @@ def _fold_solutions(G: np.ndarray, b: np.ndarray, ridges) -> list:
     lam, V = np.linalg.eigh(G)
     lam = np.maximum(lam, 0.0)
     Vb = V.T @ b
-    return [np.zeros_like(b) if np.isinf(r) else V @ (Vb / (lam + r)[:, None]) for r in ridges]
+    tiny = lam <= lam.max() * G.shape[0] * np.finfo(float).eps  # rho = 0: the pseudo-inverse (min-norm Delta)
+    out = []
+    for r in ridges:
+        if np.isinf(r):
+            out.append(np.zeros_like(b))
+            continue
+        inv = np.divide(1.0, lam + r, out=np.zeros_like(lam), where=~tiny | (r > 0))
+        out.append(V @ (Vb * inv[:, None]))
+    return out
 
 
 def cross_validate(prob: _Problem, ridges=RIDGES, n_folds: int = N_FOLDS) -> CrossValidation:

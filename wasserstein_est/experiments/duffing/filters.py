@@ -156,7 +156,7 @@ class MixtureCloudFilter:
 
 
 class W2MapParticleFilter:
-    """A cloud carried through the flow and moved to each measurement by the fitted W2 map (module docstring).
+    r"""A cloud carried through the flow and moved to each measurement by the fitted W2 map (module docstring).
 
     Per step: propagate the cloud, fit a ``components``-mixture to it (the map's
     prior), then :func:`~wasserstein_est.w2map.w2map_update` with the cloud as
