@@ -1,4 +1,4 @@
-"""Cost of one w2map_update (each map class) against one GSF update and a bootstrap PF update of equal accuracy.
+"""Cost of one w2map_update against one GSF update and a bootstrap-PF update of equal accuracy.
 
 Duffing size: the paper's 10-component prior (n = 2), cubic sensor y = x1^3 + v, R = 0.1.
 
@@ -6,22 +6,32 @@ Duffing size: the paper's 10-component prior (n = 2), cubic sensor y = x1^3 + v,
 posterior mean of N_pf prior particles (weights, mean, systematic resampling).
 Its MSE E||x - xhat||^2 over the same (x, y) test draws is measured for
 N_pf = 250, 500, ..., 32000; the table times the smallest N_pf whose MSE is
-within 0.5 % of the gsf-class map's (0.5 % is the map's documented sampling
-excess at its default N; the PF approaches Bayes as N_pf grows and the map sits
-within sampling error of Bayes on this problem).
+within 0.5 % of the gsf-class map's (the PF approaches Bayes as N_pf grows and
+the map sits within ~1 % of Bayes on this problem).
 
-Run:  python benchmarks/bench_w2map.py
+Timed per update (defaults: ridge by 5-fold CV, N by the learning curve): the
+joint draws, the GSF map, the cross-validation and final least squares, the
+conditional covariance and the transport of the draws.  The ``particles`` row
+is the Duffing filter's call (degree 2, a 2000-particle cloud transported).
+Rounds are interleaved (one call of every row per round, so a change of machine
+load hits every row alike); the table gives the median per row and the median
+of the per-round ratios to the GSF; BLAS/OpenMP pinned to one thread.
+
+Run:  python benchmarks/bench_w2map.py [--rounds 15] [--joint]
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import machine_line, median_seconds, print_table  # noqa: E402
+from _timing import machine_line, print_table  # noqa: E402
 
 import wasserstein_est as we  # noqa: E402
 
@@ -45,36 +55,62 @@ def pf_mse(prior, X, Y, n_pf, rng):
     return float(np.mean(np.sum((X - est) ** 2, axis=1)))
 
 
+def _seconds(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
 def main() -> None:
+    from threadpoolctl import threadpool_limits
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--joint", action="store_true", help="also time the joint class (~10 s a call)")
+    args = ap.parse_args()
     prior = we.load_problem(ROOT / "problems" / "duffing_10_component.json").prior
     meas = we.NonlinearMeasurement(lambda x: x[0] ** 3, [[R]], 2)
     rng = np.random.default_rng(0)
-    X, Y = we.sample_joint(prior, meas, 1000, rng=rng)
-    fit = we.fit_w2_map(prior, meas, rng=rng)  # default N
-    target = fit.mse(X, Y)
-    n_pf, mses = None, {}
-    for n in (250, 500, 1000, 2000, 4000, 8000, 16000, 32000):
-        mses[n] = pf_mse(prior, X, Y, n, rng)
-        if mses[n] <= 1.005 * target:
-            n_pf = n
-            break
-    n_pf = n_pf or 32000
-    y = Y[0]
-    rows = []
-    t_gsf = median_seconds(lambda: we.gsf_update(prior, meas, y), repeats=15)
-    for cls in ("affine", "gsf", "joint"):
-        t = median_seconds(lambda: we.w2map_update(prior, meas, y, map_class=cls, rng=1), repeats=3 if cls == "joint" else 7,
-                           min_time=0.0)
-        N = we.w2map.default_n_samples(cls, prior.n_components, 1)
-        rows.append([f"w2map_update ({cls})", N, f"{t * 1e3:.1f}", f"{t / t_gsf:.0f}"])
-    rows.append(["gsf_update (unscented)", "-", f"{t_gsf * 1e3:.2f}", "1"])
-    parts = prior.sample(n_pf, rng)
-    t_pf = median_seconds(lambda: pf_update(parts, y, rng), repeats=15)
-    rows.append([f"bootstrap PF update, N_pf = {n_pf}", n_pf, f"{t_pf * 1e3:.2f}", f"{t_pf / t_gsf:.1f}"])
+    with threadpool_limits(limits=1):
+        X, Y = we.sample_joint(prior, meas, 2000, rng=rng)
+        fit = we.fit_w2_map(prior, meas, rng=rng)  # the defaults
+        target = fit.mse(X, Y)
+        n_pf, mses = None, {}
+        for n in (250, 500, 1000, 2000, 4000, 8000, 16000, 32000):
+            mses[n] = pf_mse(prior, X, Y, n, rng)
+            if mses[n] <= 1.005 * target:
+                n_pf = n
+                break
+        n_pf = n_pf or 32000
+        y = Y[0]
+        cloud = prior.sample(2000, rng)
+        pf_parts = prior.sample(n_pf, rng)
+        rows = {
+            "gsf_update (unscented)": lambda: we.gsf_update(prior, meas, y),
+            f"bootstrap PF update, N_pf = {n_pf}": lambda: pf_update(pf_parts, y, rng),
+            "w2map_update (gsf, degree 1)": lambda: we.w2map_update(prior, meas, y, rng=rng),
+            "w2map_update (gsf, degree 2, particles=2000)": lambda: we.w2map_update(
+                prior, meas, y, rng=rng, degree=2, particles=cloud),
+            "w2map_update (affine)": lambda: we.w2map_update(prior, meas, y, map_class="affine", rng=rng),
+        }
+        if args.joint:
+            rows["w2map_update (joint)"] = lambda: we.w2map_update(prior, meas, y, map_class="joint", rng=rng)
+        for fn in rows.values():  # warm-up (imports, caches)
+            fn()
+        times = {k: [] for k in rows}
+        for _ in range(args.rounds):
+            for k, fn in rows.items():
+                times[k].append(_seconds(fn))
+    base = np.array(times["gsf_update (unscented)"])
+    table = []
+    for k, t in times.items():
+        t = np.array(t)
+        table.append([k, f"{1e3 * np.median(t):.2f}", f"{np.median(t / base):.0f}"])
     print(machine_line())
-    print(f"gsf-class map test MSE {target:.4f} (1000 test draws); PF MSE by N_pf: "
+    print(f"load average {os.getloadavg()[0]:.1f}; {args.rounds} interleaved rounds; default fit: N = {fit.n_train}, "
+          f"ridge {fit.ridge:g}; its test MSE {target:.4f} on 2000 draws; PF MSE by N_pf: "
           + ", ".join(f"{k}: {v:.4f}" for k, v in mses.items()))
-    print_table(["update", "samples", "ms per update", "x GSF"], rows)
+    print_table(["update", "ms per update (median)", "x GSF (median of round ratios)"], table)
 
 
 if __name__ == "__main__":

@@ -487,7 +487,12 @@ def _pad_degree(theta: np.ndarray, m: int, degree: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LocalCovariance:
-    r"""Local residual covariance :math:`\Sigma(y)`: the mean of :math:`r_j r_j^T` over the k nearest y_j (module docstring)."""
+    r"""Local residual covariance :math:`\Sigma(y)`: the mean of :math:`r_j r_j^T` over the k nearest y_j (module docstring).
+
+    The k nearest in the scaled Euclidean metric (``scipy.spatial.cKDTree``).
+    (A window of k consecutive sorted y_j around y's rank, tried for m = 1, was
+    5 times too wide at y = 8 on the cubic case: the window reaches into the sparse tail.)
+    """
 
     tree: object  #: scipy.spatial.cKDTree of the scaled training measurements
     outer: np.ndarray  #: r_j r_j^T, (N, n, n)
@@ -506,7 +511,7 @@ class LocalCovariance:
         """Sigma at scaled measurements Ys (T, m), floored against the GSF covariances P (T, n, n)."""
         _, idx = self.tree.query(Ys, k=self.k)
         idx = np.asarray(idx).reshape(Ys.shape[0], self.k)
-        return floor_relative(self.outer[idx].mean(axis=1), P, self.floor)
+        return floor_relative(np.mean(self.outer[idx], axis=1), P, self.floor)
 
 
 def floor_relative(S: np.ndarray, P: np.ndarray, floor: float) -> np.ndarray:
