@@ -169,6 +169,8 @@ class GSFLogits:
         """Log weights (T, M) at measurements Y (T, m)."""
         M, K = self.log_prior.shape[0], self.log_noise_weights.shape[0]
         ll = _gaussian_logpdf(Y, self.means, self.covs, "innovation covariance C_i P_i C_i^T + R_i")
+        if K == 1:  # Gaussian noise: nothing to sum over (log pi_1 = 0)
+            return ll.reshape(-1, M) + self.log_prior
         ll = logsumexp(ll.reshape(-1, M, K) + self.log_noise_weights, axis=2)
         return ll + self.log_prior
 
@@ -223,7 +225,8 @@ class GSFMap:
     def weights(self, Y: np.ndarray) -> np.ndarray:
         """Normalized GSF weights (T, M) at measurements Y (T, m)."""
         ll = self.logits(Y)
-        return np.exp(ll - logsumexp(ll, axis=1, keepdims=True))
+        w = np.exp(ll - np.max(ll, axis=1, keepdims=True))  # a softmax: the largest logit is finite
+        return w / w.sum(axis=1, keepdims=True)
 
     def __call__(self, Y: np.ndarray) -> np.ndarray:
         """The GSF posterior means (T, n) at measurements Y (T, m)."""
