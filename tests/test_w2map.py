@@ -340,3 +340,22 @@ def test_cross_validation_chooses_a_ridge_from_the_grid_and_records_it():
     assert fit.n_train <= we.w2map.MAX_GROWTH * we.w2map.default_n_samples("gsf", prior.n_components, 1)
     fixed = we.fit_w2_map(prior, meas, rng=12, n_samples=3000, ridge=1e-3)
     assert fixed.ridge == 1e-3 and fixed.n_train == 3000 and fixed.generalization_mse > 0
+
+
+def test_learning_curve_grows_n_until_the_excess_is_small(monkeypatch):
+    from wasserstein_est import w2map
+
+    # a cubic sensor (on a linear one the CV picks the GSF map, ridge inf, and there is no excess at all)
+    prior, meas = _mixture_1d(), we.NonlinearMeasurement(lambda x: x[0] ** 3, [[0.1]], 1)
+    base = w2map.default_n_samples("gsf", 3, 1)
+    # measured: from the default 1200 the estimated excess (heavy-tailed residuals) is above 1 % until N = 4800;
+    # with a zero tolerance N doubles up to the cap
+    fit = we.fit_w2_map(prior, meas, rng=13)
+    assert base < fit.n_train <= w2map.MAX_GROWTH * base
+    excess = (fit.generalization_mse - fit.train_mse) / (1 + w2map.N_FOLDS / (w2map.N_FOLDS - 1))
+    assert excess <= w2map.EXCESS_TOL * fit.generalization_mse * 1.5  # where it stopped (final-fit train MSE)
+    monkeypatch.setattr(w2map, "EXCESS_TOL", 0.0)
+    monkeypatch.setattr(w2map, "MAX_GROWTH", 4)
+    fit = we.fit_w2_map(prior, meas, rng=13, holdout=0.2)
+    assert fit.n_train >= 4 * base - round(0.2 * base) and fit.n_holdout == round(0.2 * base)
+    assert fit.holdout_mse > 0 and fit.ridge < np.inf

@@ -658,7 +658,8 @@ def _fit(prior, meas, *, map_class, n_samples, ridge, degree, holdout, noise, ge
         excess = (cv.mse - train) / (1.0 + N_FOLDS / (N_FOLDS - 1))
         if samples is not None or n_samples is not None or excess <= EXCESS_TOL * cv.mse or Xt.shape[0] >= cap:
             break
-        grow = int(min(cap, max(2 * Xt.shape[0], np.ceil(Xt.shape[0] * excess / (EXCESS_TOL * cv.mse)))))
+        need = np.ceil(Xt.shape[0] * excess / (EXCESS_TOL * cv.mse)) if EXCESS_TOL > 0 else cap  # excess ~ 1/N
+        grow = int(min(cap, max(2 * Xt.shape[0], need)))
         Xn, Yn, _ = draw_joint(prior, meas, grow - Xt.shape[0], noise, gen)
         Xt, Yt = np.vstack([Xt, Xn]), np.vstack([Yt, Yn])
     status = "lstsq"
