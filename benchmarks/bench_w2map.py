@@ -105,7 +105,7 @@ def main() -> None:
     table = []
     for k, t in times.items():
         t = np.array(t)
-        table.append([k, f"{1e3 * np.median(t):.2f}", f"{np.median(t / base):.0f}"])
+        table.append([k, f"{1e3 * np.median(t):.2f}", f"{np.median(t / base):.3g}"])
     print(machine_line())
     print(f"load average {os.getloadavg()[0]:.1f}; {args.rounds} interleaved rounds; default fit: N = {fit.n_train}, "
           f"ridge {fit.ridge:g}; its test MSE {target:.4f} on 2000 draws; PF MSE by N_pf: "
