@@ -146,9 +146,11 @@ def test_monte_carlo_prediction_moments_are_the_propagated_sample_moments():
     assert res.converged and res.mixture.n_components == 4 and res.particles.shape == (3000, 2)
     # the documented draw order with Q = 0: the N samples of the belief, propagated
     np.testing.assert_array_equal(res.particles, dyn.f(mix.sample(3000, np.random.default_rng(11))))
-    # EM's M-step preserves the cloud's first two moments (plus reg_covar on the diagonal)
+    # EM's M-step preserves the cloud's first two moments (plus reg_covar on the diagonal, in units of
+    # each coordinate's standard deviation rounded to a power of two)
+    scale = 2.0 ** np.round(np.log2(res.particles.std(axis=0)))
     np.testing.assert_allclose(res.mixture.mean, res.particles.mean(axis=0), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(res.mixture.cov, np.cov(res.particles.T, bias=True) + 1e-6 * np.eye(2),
+    np.testing.assert_allclose(res.mixture.cov, np.cov(res.particles.T, bias=True) + 1e-6 * np.diag(scale**2),
                                rtol=1e-9, atol=1e-12)
     # same seed, same result; predict() returns the mixture
     again = predict(mix, dyn, method="monte-carlo", n_samples=3000, n_components=4, rng=11)

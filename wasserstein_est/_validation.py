@@ -72,6 +72,9 @@ def _as_float_array(a, name: str) -> np.ndarray:
     if kind == "O":  # Python ints too large for int64, Fractions, Decimals, or mixed junk
         flat = raw.ravel().tolist() if raw.ndim else [raw.item()]
         for v in flat:
+            if v is None:
+                raise ValueError(f"{name} must hold real numbers; got None inside the array (NumPy would read it "
+                                 "as NaN)")
             if isinstance(v, (bool, np.bool_)) or isinstance(v, (complex, np.complexfloating)) or isinstance(v, (str, bytes)):
                 raise ValueError(f"{name} must hold real numbers; got an element {v!r} of type {type(v).__name__}")
         try:
@@ -89,6 +92,11 @@ def _as_float_array(a, name: str) -> np.ndarray:
     if kind in "USV" or kind not in "iuf":
         raise ValueError(f"{name} must be a numeric array; got dtype {raw.dtype}")
     return np.array(raw, dtype=float)
+
+
+def as_real_array(a, name: str) -> np.ndarray:
+    """``a`` as a new float64 array, NaN and inf allowed; complex, boolean, string, None and object input refused."""
+    return _as_float_array(a, name)
 
 
 def check_array(a, name: str, *, ndim: int | None = None, shape=None) -> np.ndarray:
@@ -350,3 +358,42 @@ def freeze(a: np.ndarray) -> np.ndarray:
     """Mark an array read-only (the types built on it are immutable)."""
     a.setflags(write=False)
     return a
+
+
+def callback_output(value, name: str, size: int | None = None, shape: tuple | None = None) -> np.ndarray:
+    """What a user callback returned, as a new float64 array (a copy: callbacks may reuse one buffer).
+
+    ``name`` names the callback as the user wrote it (``"f"``, ``"g"``,
+    ``"jacobian"``, ``"residual(a, b)"``); ``size`` is the number of values
+    expected (returned flat, from any shape holding them), ``shape`` an exact
+    shape to reshape to; with neither the array keeps its shape.
+
+    Raises
+    ------
+    ValueError
+        If the value is not real numbers (complex, strings, None, objects),
+        or holds the wrong number of values; the message names the callback.
+    """
+    try:
+        raw = np.array(value)  # a copy, never a view of the callback's buffer
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ValueError(f"{name} must return real numbers; it returned {type(value).__name__} ({exc})") from None
+    kind = raw.dtype.kind
+    if kind == "c":
+        raise ValueError(f"{name} must return real numbers; it returned complex values (dtype {raw.dtype}); "
+                         "return the real part if that is meant")
+    if kind not in "biuf":
+        try:
+            raw = np.array(raw, dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{name} must return real numbers; it returned {type(value).__name__} of dtype "
+                             f"{raw.dtype}") from None
+    out = np.array(raw, dtype=float)
+    want = int(np.prod(shape)) if shape is not None else size
+    if want is not None and out.size != want:
+        form = f"shape {tuple(shape)}" if shape is not None else f"{want} value{'s' if want != 1 else ''}"
+        raise ValueError(f"{name} must return {form}; it returned {out.size} value{'s' if out.size != 1 else ''} "
+                         f"(shape {out.shape})")
+    if shape is not None:
+        return out.reshape(shape)
+    return out.ravel() if size is not None else out

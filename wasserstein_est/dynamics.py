@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import check_array, check_covariance, freeze
+from ._validation import callback_output, check_array, check_covariance, freeze
 from .distributions import _Frozen
 from .nonlinear import _trace
 
@@ -91,11 +91,17 @@ class LinearDynamics(_Frozen):
 
     def __init__(self, F, Q, B=None):
         Fm = check_array(F, "F")
-        if Fm.ndim == 0:
+        scalar = Fm.ndim == 0
+        if scalar:
             Fm = Fm.reshape(1, 1)
         if Fm.ndim != 2 or Fm.shape[0] != Fm.shape[1]:
             raise ValueError(f"F must be a square (n, n) matrix; got shape {Fm.shape}")
         n = Fm.shape[0]
+        q_shape = np.shape(Q)
+        if scalar and q_shape not in ((), (1,), (1, 1)) and len(q_shape) == 2 and q_shape[0] == q_shape[1]:
+            k = q_shape[0]
+            raise ValueError(f"F must be an ({k}, {k}) matrix to match Q's shape {q_shape}; got a scalar F "
+                             f"(a scalar F is a one-state model; pass e.g. {Fm[0, 0]:g} * np.eye({k}))")
         Qm = _check_Q(Q, n)
         Bm = None
         if B is not None:
@@ -253,7 +259,7 @@ class NonlinearDynamics(_Frozen):
             J = ca.jacobian(expr, x) if jacobian is None else ca.SX.zeros(n, n)
             fn = ca.Function("f_and_jacobian", [x], [expr, J])
         else:
-            out = np.atleast_1d(np.asarray(f(np.zeros(n)), dtype=float)).ravel()
+            out = callback_output(f(np.zeros(n)), "f").ravel()
             if out.shape != (n,):
                 raise ValueError(f"f must map a state of length {n} to a state of length {n}; "
                                  f"it returns length {out.size}")
@@ -265,8 +271,8 @@ class NonlinearDynamics(_Frozen):
 
     def _check_vectorized(self) -> None:
         probes = np.stack([np.linspace(0.3, 1.1, self._n), np.linspace(-0.7, 0.4, self._n)])
-        got = np.asarray(self._vec(probes.copy()), dtype=float)
-        want = np.array([np.atleast_1d(np.asarray(self._f(p), dtype=float)).ravel() for p in probes])
+        got = callback_output(self._vec(probes.copy()), "vectorized")
+        want = np.array([callback_output(self._f(p), "f", size=self._n) for p in probes])
         if got.shape != want.shape or not np.allclose(got, want, rtol=VECTORIZED_RTOL, atol=1e-12):
             raise ValueError(f"vectorized must map points (N, {self._n}) to f of each point; at two probe points "
                              f"it returns {np.array2string(got.ravel(), precision=6)} where f gives "
@@ -314,11 +320,11 @@ class NonlinearDynamics(_Frozen):
         pts = _check_points(x, self._n)
         N = pts.shape[0]
         if self._vec is not None:
-            out = np.asarray(self._vec(pts), dtype=float).reshape(N, self._n)
+            out = callback_output(self._vec(pts), "vectorized", shape=(N, self._n))
         elif self._fn is not None:
             out = np.array(self._mapped(N)(pts.T)[0], dtype=float).T.reshape(N, self._n)
         else:
-            out = np.array([np.atleast_1d(np.asarray(self._f(p), dtype=float)).ravel() for p in pts]).reshape(N, -1)
+            out = np.array([callback_output(self._f(p), "f", size=self._n) for p in pts]).reshape(N, self._n)
         if not np.all(np.isfinite(out)):
             raise ValueError("f is not finite at some of the points")
         return out
@@ -335,7 +341,7 @@ class NonlinearDynamics(_Frozen):
         pts = _check_points(x, self._n)
         N, n = pts.shape
         if self._jac is not None:
-            jacs = np.array([np.asarray(self._jac(p), dtype=float).reshape(n, n) for p in pts])
+            jacs = np.array([callback_output(self._jac(p), "jacobian", shape=(n, n)) for p in pts])
         elif self._fn is not None:
             jac = self._mapped(N)(pts.T)[1]
             jacs = np.array(jac, dtype=float).reshape(n, N, n).transpose(1, 0, 2)  # [J_1 | J_2 | ...]

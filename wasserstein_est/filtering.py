@@ -34,17 +34,18 @@ plugs in with one entry there, or is passed to :func:`run_filter` directly.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from ._validation import check_rng, freeze
+from ._validation import as_real_array, check_rng, freeze
 from .distributions import Gaussian, GaussianMixture
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .gsf import gsf_step
 from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
-                     kalman_step)
+                     diffuse_start, kalman_step, run_diffuse_head)
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
 from .prediction import predict
@@ -164,7 +165,7 @@ def _schedule(model, name: str, T: int, kinds: tuple) -> Callable:
 def _rows(values, name: str) -> list:
     """Rows of ``ys`` (or controls): None for a missing one (None or all NaN), else a float array."""
     if isinstance(values, np.ndarray) and values.dtype != object:
-        arr = np.asarray(values, dtype=float)
+        arr = as_real_array(values, name)
         if arr.ndim == 1:
             arr = arr[:, None]  # (T,): one scalar per step
         if arr.ndim != 2:
@@ -179,8 +180,13 @@ def _rows(values, name: str) -> list:
         return [None if m else r for m, r in zip(missing.tolist(), arr)]
     else:
         try:
-            rows = [None if r is None else np.atleast_1d(np.asarray(r, dtype=float)) for r in values]
-        except (TypeError, ValueError) as exc:
+            seq = list(values)
+        except TypeError:
+            raise ValueError(f"{name} must be a (T, m) array or a sequence of rows (None for a missing one); "
+                             f"got {type(values).__name__}") from None
+        try:
+            rows = [None if r is None else np.atleast_1d(as_real_array(r, f"{name}[{k}]")) for k, r in enumerate(seq)]
+        except ValueError as exc:
             raise ValueError(f"{name} must be a (T, m) array or a sequence of rows (None for a missing one); "
                              f"{exc}") from None
     if not rows:
@@ -307,17 +313,32 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         if len(us) != T:
             raise ValueError(f"controls must have one row per step of ys ({T}); got {len(us)}")
     opts = _predict_options(predict_method, predict_options)
+    head = None
+    if upd is kalman_step and type(belief) is Gaussian and predict_method in (None, "exact") and not opts \
+            and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"} \
+            and diffuse_start(belief, meas_at(0)):
+        _check_kalman_options(**update_kwargs)
+        head = run_diffuse_head(belief, dyn_at, meas_at, rows, us, update_first)
+        belief = head.belief
+        if head.start == T:
+            return _filter_run(*head.lists, rows)
+    start = 0 if head is None else head.start
     if (upd is kalman_step and type(belief) is Gaussian and type(dynamics) is LinearDynamics
             and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
             and belief.dim == dynamics.dim_state == meas.dim_state
             and not opts and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
-        return _run_linear_kalman(belief, dynamics, meas, rows, update_first, **update_kwargs)
+        run = _run_linear_kalman(belief, dynamics, meas, rows[start:], update_first, **update_kwargs)
+        if head is None:
+            return run
+        return _filter_run([*head.lists[0], *run.priors], [*head.lists[1], *run.posteriors],
+                           [*head.lists[2], *run.log_likelihoods.tolist()], [*head.lists[3], *run.statuses],
+                           [*head.lists[4], *run.results], rows)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
 
-    priors, posts, lls, statuses, results = [], [], [], [], []
-    for k in range(T):
+    priors, posts, lls, statuses, results = ([], [], [], [], []) if head is None else head.lists
+    for k in range(start, T):
         prior = belief if update_first else step_predict(belief, k)
         m_k = meas_at(k)
         if rows[k] is None:
@@ -329,12 +350,21 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
                 raise ValueError(f"ys[{k}]: {exc}") from None
             out = apply_update(upd, prior, m_k, y, **update_kwargs)
             post, ll, status, res = out.posterior, out.log_likelihood, out.status, out.result
+            if ll is not None and not math.isfinite(ll):
+                raise ValueError(f"the update returned a log-likelihood of {ll} at step {k}; an update's "
+                                 "log_likelihood must be a finite float (log p(y_k | y_<k)) or None")
         priors.append(prior)
         posts.append(post)
         lls.append(ll)
         statuses.append(status)
         results.append(res)
         belief = step_predict(post, k) if update_first and k < T - 1 else post
+    return _filter_run(priors, posts, lls, statuses, results, rows)
+
+
+def _filter_run(priors, posts, lls, statuses, results, rows) -> FilterRun:
+    """The :class:`FilterRun` of per-step lists."""
+    T = len(rows)
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))
@@ -343,8 +373,15 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     else:
         ll_arr = freeze(np.array(lls, dtype=float))
         total = float(np.sum(ll_arr))
-    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, total, tuple(statuses),
+    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, total, tuple(statuses[:T]),
                      tuple(results))
+
+
+def _check_kalman_options(covariance_form: str = "joseph", linearization: str = "unscented",
+                          unscented_params: dict | None = None) -> None:
+    if covariance_form not in ("joseph", "standard"):
+        raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
+    check_linearization(None, linearization)
 
 
 #: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of

@@ -26,13 +26,16 @@ from typing import Literal, NamedTuple
 import math
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from ._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
 from .distributions import Gaussian, _LOG_2PI
 from .linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
+from .dynamics import LinearDynamics
 from .nonlinear import LINEARIZATIONS, NonlinearMeasurement, component_models, innovation_residual
+from .prediction import predict
 from .wasserstein import power_of_two_scale
 
 CovarianceForm = Literal["joseph", "standard"]
@@ -646,3 +649,227 @@ def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unsce
                                           name="innovation covariance C P C^T + R",
                                           residual=innovation_residual(meas))
     return [Gaussian._trusted(means[t, 0], covs[0]) for t in range(Yv.shape[0])]
+
+
+#: F_inf = |A^T c|^2 at or below this fraction of |c|^2 |A|_F^2 is round-off of an earlier projection
+#: (~(n eps)^2 ~ 1e-30): the sensor row does not see the diffuse part.  A genuine diffuse variance below
+#: 1e-24 of the largest (a standard deviation 1e-12 of the largest) is taken for round-off too.
+DIFFUSE_TOL = 1e-24
+
+
+@dataclass(frozen=True)
+class DiffuseBelief:
+    r"""A Gaussian whose covariance is kept in two parts, :math:`P = \kappa A A^T + P_*`.
+
+    ``kappa`` is a power of two (the prior's scale), ``A`` (n, r) a factor of
+    the diffuse part :math:`P_\infty = A A^T` (r columns, one fewer after each
+    measurement row that sees it) and ``Ps`` the finite part.  Every update and
+    prediction on it is exact at this finite :math:`\kappa` (no
+    :math:`1/\kappa` term is dropped); see :func:`diffuse_update`.
+    """
+
+    mean: np.ndarray
+    A: np.ndarray
+    Ps: np.ndarray
+    kappa: float
+
+    @property
+    def rank(self) -> int:
+        """Columns of ``A`` left (0: the diffuse period is over and the covariance is ``Ps``)."""
+        return self.A.shape[1]
+
+    def cov(self) -> np.ndarray:
+        """The covariance :math:`\\kappa A A^T + P_*` in one array."""
+        return symmetric_part(self.kappa * (self.A @ self.A.T) + self.Ps)
+
+    def gaussian(self) -> Gaussian:
+        """The belief as a :class:`~wasserstein_est.distributions.Gaussian`."""
+        return Gaussian._trusted(self.mean.copy(), self.cov())
+
+
+def diffuse_split(prior: Gaussian) -> DiffuseBelief:
+    r"""The prior as :math:`\kappa P_\infty + P_*`, exactly: :math:`\kappa` a power of two of its scale.
+
+    A diagonal prior puts the variances below 1e-8 of the largest in
+    :math:`P_*` (they are then not confused with round-off of the diffuse
+    part); otherwise :math:`P_\infty = P / \kappa` and :math:`P_* = 0`
+    (dividing by a power of two is exact).
+    """
+    P = prior.cov
+    d = np.diag(P)
+    kappa = power_of_two_scale(float(d.max()))
+    if np.count_nonzero(P - np.diag(d)) == 0:
+        big = d >= 1e-8 * d.max()
+        A = np.diag(np.sqrt(np.where(big, d, 0.0) / kappa))[:, big]
+        Ps = np.diag(np.where(big, 0.0, d))
+    else:
+        Ps = np.zeros_like(P)
+        A = _psd_root(P / kappa)
+    return DiffuseBelief(prior.mean.copy(), np.array(A, dtype=float), Ps, kappa)
+
+
+def _diffuse_row(b: DiffuseBelief, c: np.ndarray, v: float):
+    r"""One whitened scalar row :math:`y = c^T x + n`, :math:`n \sim N(0, 1)`, with innovation ``v``.
+
+    With :math:`a = A^T c`, :math:`F_\infty = a^T a`, :math:`M_\infty = A a`,
+    :math:`M_* = P_* c`, :math:`F_* = c^T P_* c + 1` the exact update at finite
+    :math:`\kappa` (:math:`F = \kappa F_\infty + F_*`, :math:`g = \kappa / F`) is
+
+    .. math::
+
+        K &= g (M_\infty + M_* / \kappa), \qquad x^+ = x + K v, \\
+        A^+ &= A\, Q_\perp \quad (Q_\perp: \text{an orthonormal basis of } a^\perp), \\
+        P_*^+ &= (I - K c^T) P_* (I - K c^T)^T + K K^T + \frac{g^2 F_\infty}{\kappa} e e^T,
+        \quad e = M_\infty F_* / F_\infty - M_*,
+
+    and :math:`\kappa A^+ A^{+T} + P_*^+` is the Joseph form of the whole
+    covariance.  When the row does not see the diffuse part
+    (:math:`F_\infty` at round-off, :data:`DIFFUSE_TOL`) it is the usual
+    update of :math:`P_*` and ``A`` is unchanged.  Returns the new belief and
+    :math:`\log N(v; 0, F)`.
+    """
+    kappa, A, Ps = b.kappa, b.A, b.Ps
+    a = A.T @ c
+    f_inf = float(a @ a)
+    Ms = Ps @ c
+    f_s = float(c @ Ms) + 1.0
+    n = len(c)
+    if A.shape[1] and f_inf > DIFFUSE_TOL * float(c @ c) * float(np.vdot(A, A)):
+        M_inf = A @ a
+        denom = f_inf + f_s / kappa  # F / kappa
+        g = 1.0 / denom
+        K = g * (M_inf + Ms / kappa)
+        e = M_inf * (f_s / f_inf) - Ms
+        J = np.eye(n) - np.outer(K, c)
+        Ps = J @ Ps @ J.T + np.outer(K, K) + (g * g * f_inf / kappa) * np.outer(e, e)
+        Q, _ = np.linalg.qr(a[:, None], mode="complete")
+        A = A @ Q[:, 1:]
+        loglik = -0.5 * (_LOG_2PI + math.log(kappa) + math.log(denom) + v * v / denom / kappa)
+    else:
+        K = Ms / f_s
+        J = np.eye(n) - np.outer(K, c)
+        Ps = J @ Ps @ J.T + np.outer(K, K)
+        loglik = -0.5 * (_LOG_2PI + math.log(f_s) + v * v / f_s)
+    return DiffuseBelief(b.mean + K * v, A, symmetric_part(Ps), kappa), loglik
+
+
+def diffuse_update(b: DiffuseBelief, meas: LinearMeasurement, y: np.ndarray):
+    r"""The Kalman update of a :class:`DiffuseBelief`, exact at its finite :math:`\kappa` (eqs. (update), (sigmae+)).
+
+    The sensor is whitened, :math:`L_R^{-1} y = L_R^{-1} C x + n'` with
+    :math:`R = L_R L_R^T`, and its rows are processed one at a time
+    (Koopman and Durbin's univariate treatment of the exact diffuse
+    initialization; here no :math:`1/\kappa` term is dropped, so the result
+    is that of the finite prior).  A row that sees the diffuse part removes
+    one column of ``A``.
+
+    Returns
+    -------
+    (DiffuseBelief, KalmanStep)
+        The posterior and the step record (its ``posterior`` is the
+        posterior as one Gaussian; ``gain`` is :math:`P^+ C^T R^{-1}`, which
+        equals :math:`P C^T S^{-1}`).
+    """
+    C, R = meas.C, meas.R
+    L = np.linalg.cholesky(R)
+    Cw = solve_triangular(L, C, lower=True)
+    nu = y - C @ b.mean
+    S = symmetric_part(b.kappa * ((C @ b.A) @ (C @ b.A).T) + C @ b.Ps @ C.T + R)
+    yw = solve_triangular(L, y, lower=True)
+    loglik = -float(np.log(np.diag(L)).sum())
+    post = b
+    for i in range(C.shape[0]):
+        post, ll = _diffuse_row(post, Cw[i], float(yw[i] - Cw[i] @ post.mean))
+        loglik += ll
+    # A^+ is orthogonal to every row of C (each was projected out or did not see it): K = P_*^+ C^T R^-1
+    gain = solve_triangular(L, Cw @ post.Ps, lower=True, trans="T").T
+    step = KalmanStep(post.gaussian(), freeze(gain), freeze(nu), freeze(S), loglik)
+    return post, step
+
+
+def diffuse_predict(b: DiffuseBelief, dynamics, u=None) -> DiffuseBelief:
+    r"""Linear prediction of a :class:`DiffuseBelief`: :math:`x' = F x + B u`, :math:`A' = F A`, :math:`P_*' = F P_* F^T + Q`."""
+    F = dynamics.F
+    mean = F @ b.mean
+    off = dynamics.offset(u)
+    if off is not None:
+        mean = mean + off
+    return DiffuseBelief(mean, F @ b.A, symmetric_part(F @ b.Ps @ F.T + dynamics.Q), b.kappa)
+
+
+#: A Gaussian prior starts diffuse (:func:`run_diffuse_head`) when a whitened sensor row sees a prior
+#: variance this many times its noise, or when the prior's variances span this ratio squared: the
+#: plain Kalman recursion loses ~eps x this ratio to cancellation (2.4 % at 1e16, 4e51 at 1e100).
+DIFFUSE_RATIO = 1e4
+
+
+def diffuse_start(belief: Gaussian, meas) -> bool:
+    """Whether a Kalman run starts ``belief`` in the two-part form of :class:`DiffuseBelief` (:data:`DIFFUSE_RATIO`)."""
+    if type(meas) is not LinearMeasurement or meas.dim_state != belief.dim:
+        return False
+    try:
+        L = np.linalg.cholesky(meas.R)
+    except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion
+        return False
+    Cw = solve_triangular(L, meas.C, lower=True)
+    seen = np.einsum("ij,jk,ik->i", Cw, belief.cov, Cw)
+    d = np.diag(belief.cov)
+    pos = d[d > 0]
+    return bool(seen.max() >= DIFFUSE_RATIO or (pos.size and pos.max() >= DIFFUSE_RATIO**2 * pos.min()))
+
+
+@dataclass(frozen=True)
+class DiffuseHead:
+    """What :func:`run_diffuse_head` hands to the ordinary loop."""
+
+    start: int  #: the first step the ordinary loop runs
+    belief: Gaussian  #: its belief (the covariance is the finite part alone once the diffuse part is gone)
+    lists: tuple  #: priors, posteriors, log-likelihoods, statuses, results of steps 0 .. start - 1
+
+
+def run_diffuse_head(belief: Gaussian, dyn_at, meas_at, rows, us, update_first: bool) -> DiffuseHead:
+    r"""The first steps of a Kalman run from a vague prior, exact at its finite scale.
+
+    The prior covariance is kept as :math:`\kappa A A^T + P_*`
+    (:func:`~wasserstein_est.kalman.diffuse_split`) and updated and predicted
+    in that form (:func:`~wasserstein_est.kalman.diffuse_update`,
+    :func:`~wasserstein_est.kalman.diffuse_predict`) until every column of
+    ``A`` has been seen by a measurement row; the ordinary loop takes over
+    from there, on :math:`P_*`.  A step whose models are not linear hands
+    over at once (as the plain Kalman recursion).
+    """
+    T = len(rows)
+    b = diffuse_split(belief)
+    lists = ([], [], [], [], [])
+    k = 0
+    while k < T and b.rank:
+        dyn, m_k = dyn_at(k), meas_at(k)
+        if type(m_k) is not LinearMeasurement or (type(dyn) is not LinearDynamics and not (update_first and k == T - 1)):
+            break
+        m_k.check_state_dim(b.mean.shape[0])
+        if not update_first:
+            b = _diffuse_predicted(b, dyn, us[k])
+        prior = b.gaussian()
+        if rows[k] is None:
+            post, ll, res = prior, 0.0, None
+        else:
+            try:
+                y = m_k.check_y(rows[k])
+            except ValueError as exc:
+                raise ValueError(f"ys[{k}]: {exc}") from None
+            b, res = diffuse_update(b, m_k, y)
+            post, ll = res.posterior, res.log_likelihood
+        for lst, v in zip(lists, (prior, post, ll, None, res)):
+            lst.append(v)
+        if update_first and k < T - 1:
+            b = _diffuse_predicted(b, dyn, us[k])
+        k += 1
+    return DiffuseHead(k, b.gaussian(), lists)
+
+
+def _diffuse_predicted(b, dyn, u):
+    """:func:`~wasserstein_est.kalman.diffuse_predict` after the checks of :func:`predict` (its errors)."""
+    predict(Gaussian._trusted(b.mean, b.Ps), dyn, u=u)
+    return diffuse_predict(b, dyn, u)
+
+

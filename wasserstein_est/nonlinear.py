@@ -47,7 +47,7 @@ from typing import Literal
 
 import numpy as np
 
-from ._validation import as_square, check_array, check_measurement, freeze
+from ._validation import callback_output, as_square, check_array, check_measurement, freeze
 from .distributions import _Frozen
 from .linalg import symmetric_part
 from .measurement import LinearMeasurement
@@ -81,7 +81,7 @@ def _trace(g, n: int):
         # check it against direct numeric calls of g at two points.
         fn = ca.Function("g_traced", [x], [expr])
         for probe in (np.linspace(0.3, 1.1, n), np.linspace(-0.7, 0.4, n)):
-            direct = np.atleast_1d(np.asarray(g(probe), dtype=float)).ravel()
+            direct = callback_output(g(probe), "g").ravel()
             traced = np.array(fn(probe), dtype=float).ravel()
             if direct.shape != traced.shape or not np.allclose(traced, direct, rtol=1e-10, atol=1e-12):
                 return None
@@ -153,7 +153,7 @@ class NonlinearMeasurement(_Frozen):
                 "write it with arithmetic, NumPy ufuncs or casadi functions, or pass jacobian="
             )
         else:
-            m = np.atleast_1d(np.asarray(g(np.zeros(n)), dtype=float)).size
+            m = callback_output(g(np.zeros(n)), "g").size
         if Rm.shape != (m, m):
             fix = ("; pass R as [[r]] or a scalar r for a 1-D sensor" if m == 1
                    else f"; pass a {m} x {m} matrix (e.g. r * np.eye({m}))" if Rm.shape == (1, 1) else "")
@@ -187,10 +187,14 @@ class NonlinearMeasurement(_Frozen):
     def residual(self, a, b) -> np.ndarray:
         r"""Measurement-space difference :math:`a - b` for arrays (..., m), angles wrapped to :math:`[-\pi, \pi)`."""
         if self._residual is not None:
-            out = np.asarray(self._residual(a, b), dtype=float)
-            if out.shape != np.broadcast_shapes(np.shape(a), np.shape(b)):
-                raise ValueError(f"residual(a, b) must return an array of shape "
-                                 f"{np.broadcast_shapes(np.shape(a), np.shape(b))}; got {out.shape}")
+            want = np.broadcast_shapes(np.shape(a), np.shape(b))
+            out = callback_output(self._residual(a, b), "residual(a, b)")
+            if out.shape != want:
+                raise ValueError(f"residual(a, b) must return an array of shape {want}; got {out.shape}")
+            if not np.all(np.isfinite(out)):
+                i = tuple(int(j) for j in np.argwhere(~np.isfinite(out))[0])
+                raise ValueError(f"residual(a, b) returned {out[i]} at index {i}; it must return finite differences "
+                                 "wherever a and b are finite")
             return out
         d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
         if self._angles:
@@ -247,15 +251,15 @@ class NonlinearMeasurement(_Frozen):
             vals = np.array(val, dtype=float).T.reshape(N, m)
             jacs = np.array(jac, dtype=float).reshape(m, N, n).transpose(1, 0, 2)  # [J_1 | J_2 | ...]
         else:
-            vals = np.array([np.atleast_1d(np.asarray(self._g(p), dtype=float)) for p in pts]).reshape(N, m)
+            vals = np.array([callback_output(self._g(p), "g", size=m) for p in pts]).reshape(N, m)
             jacs = np.array([self._jacobian_at(p) for p in pts])
         if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(jacs))):
             raise ValueError("g or its Jacobian is not finite at some of the points")
         return vals, jacs
 
     def _jacobian_at(self, p: np.ndarray) -> np.ndarray:
-        J = np.asarray(self._jac(p), dtype=float)
         m, n = self.dim_meas, self._n
+        J = callback_output(self._jac(p), "jacobian")
         if J.shape != (m, n) and not (m == 1 and J.shape == (n,)):
             raise ValueError(f"jacobian must return an array of shape ({m}, {n}) (dg/dx); got shape {J.shape}")
         return J.reshape(m, n)

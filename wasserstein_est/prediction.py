@@ -26,7 +26,9 @@ For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
 
 EM's fixed point preserves the first two moments of the cloud: the fitted
 mixture's mean is the particles' mean and its covariance their (biased)
-covariance plus ``reg_covar`` times the identity.
+covariance plus ``reg_covar`` times the identity -- in
+:func:`predict_monte_carlo`, the identity in units of each coordinate's
+standard deviation (rounded to a power of two; :func:`coordinate_scales`).
 """
 
 from __future__ import annotations
@@ -109,6 +111,7 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
     if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or not 1 <= n_components <= N:
         raise ValueError(f"n_components must be an integer between 1 and the number of samples {N}; "
                          f"got {n_components!r}")
+    check_em_options(reg_covar=reg_covar, max_iter=max_iter, tol=tol, n_init=n_init, init_params=init_params)
     start = {}
     if init_mixture is not None:
         if not isinstance(init_mixture, GaussianMixture) or init_mixture.n_components != n_components \
@@ -129,6 +132,32 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
             raise  # a bad option: scikit-learn's own message
         raise SolverFailedError(f"mixture fit failed: {exc}", "fit_failed") from None
     return MixtureFit(GaussianMixture.from_sklearn(gmm), bool(gmm.converged_), int(gmm.n_iter_))
+
+
+#: EM initializations of scikit-learn's GaussianMixture (``init_params``).
+EM_INITS = ("kmeans", "k-means++", "random", "random_from_data")
+
+
+def check_em_options(*, reg_covar, max_iter, tol, n_init, init_params, extra_inits: tuple = ()) -> None:
+    """The EM options of :func:`fit_mixture`, checked here so that errors name our arguments.
+
+    Raises
+    ------
+    ValueError
+        On a negative or non-finite ``reg_covar`` or ``tol``, a ``max_iter``
+        or ``n_init`` that is not a positive integer, or an unknown
+        ``init_params``.
+    """
+    for name, v in (("reg_covar", reg_covar), ("tol", tol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) \
+                or v < 0:
+            raise ValueError(f"{name} must be a finite number >= 0; got {v!r}")
+    for name, v in (("max_iter", max_iter), ("n_init", n_init)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer; got {v!r}")
+    inits = (*extra_inits, *EM_INITS)
+    if not isinstance(init_params, str) or init_params not in inits:
+        raise ValueError(f"init_params must be one of {', '.join(map(repr, inits))}; got {init_params!r}")
 
 
 def _components(belief) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +223,10 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
         Control input (linear dynamics with ``B`` only).
     reg_covar, max_iter, tol, n_init
         EM options of scikit-learn's ``GaussianMixture`` (its defaults).
+        EM runs on the particles divided per coordinate by a power of two
+        near their standard deviation (:func:`coordinate_scales`), so
+        ``reg_covar`` is relative: :math:`r s_i^2` is added to coordinate
+        i's variance, and the prediction does not depend on the units.
     init_params : {"kmeans", "belief", "k-means++", "random", "random_from_data"}
         EM's initialization.  ``"belief"`` warm-starts EM at the propagated
         belief: each sample is drawn from one component of a mixture belief
@@ -222,6 +255,8 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     """
     _components(belief)
     _check_dynamics(belief, dynamics)
+    check_em_options(reg_covar=reg_covar, max_iter=max_iter, tol=tol, n_init=n_init, init_params=init_params,
+                     extra_inits=("belief",))
     gen = check_rng(rng)
     N = _check_n_samples(n_samples)
     flow = _flow(dynamics, u)
@@ -233,12 +268,33 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     particles = flow(samples)
     if np.any(dynamics.Q != 0):
         particles = particles + Gaussian._trusted(np.zeros(dynamics.dim_state), dynamics.Q).sample(N, gen)
-    start = None if labels is None else _labelled_start(particles, labels, n_components, reg_covar)
+    scale = coordinate_scales(particles)
+    scaled = particles / scale  # exact: powers of two
+    start = None if labels is None else _labelled_start(scaled, labels, n_components, reg_covar)
     used = "belief" if start is not None else ("kmeans" if warm else init_params)
-    fit = fit_mixture(particles, n_components, seed=int(gen.integers(2**31 - 1)), reg_covar=reg_covar,
+    fit = fit_mixture(scaled, n_components, seed=int(gen.integers(2**31 - 1)), reg_covar=reg_covar,
                       max_iter=max_iter, tol=tol, n_init=n_init, init_params="kmeans" if warm else init_params,
                       init_mixture=start)
-    return MonteCarloPrediction(fit.mixture, freeze(particles), fit.converged, fit.n_iter, used)
+    mix = fit.mixture
+    if np.any(scale != 1.0):
+        mix = GaussianMixture._trusted(mix.weights, mix.means * scale, mix.covs * np.multiply.outer(scale, scale))
+    return MonteCarloPrediction(mix, freeze(particles), fit.converged, fit.n_iter, used)
+
+
+def coordinate_scales(points: np.ndarray) -> np.ndarray:
+    r"""Per coordinate the power of two nearest the cloud's standard deviation (1 where it is 0).
+
+    :func:`predict_monte_carlo` fits EM to ``points / scales`` and scales the
+    fit back (both exact), so that scikit-learn's absolute ``reg_covar`` acts
+    as a relative one, :math:`r\, s_i^2` on coordinate i: the prediction does
+    not depend on the units.  A cloud whose standard deviations are within
+    :math:`2^{\pm 1/2}` of 1 is fitted unscaled (the scales are exactly 1).
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        std = np.std(points, axis=0)
+    ok = np.isfinite(std) & (std > 0)
+    exps = np.where(ok, np.round(np.log2(np.where(ok, std, 1.0))), 0.0)
+    return np.ldexp(1.0, np.clip(exps, -1022, 1023).astype(int))
 
 
 def _labelled_start(points: np.ndarray, labels: np.ndarray, M: int, reg_covar: float) -> GaussianMixture:

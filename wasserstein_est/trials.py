@@ -39,7 +39,7 @@ from ._validation import check_array, check_covariance, check_weights, freeze
 from .distributions import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
 from .dynamics import LinearDynamics
 from .gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from .kalman import _FAST_RANGE, joseph_covariance, kalman_step
+from .kalman import _FAST_RANGE, diffuse_start, joseph_covariance, kalman_step, run_diffuse_head
 from .linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
 from .prediction import predict
@@ -653,6 +653,10 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
             msg = str(exc).replace("Y[", "ys[").replace("]", f", {k}]", 1)
             raise ValueError(msg) from None
     mix = isinstance(belief, MixtureTrials)
+    if not mix:
+        diffuse = _diffuse_trials(belief, meas)
+        if diffuse.any():
+            return _run_diffuse_trials(belief, dynamics, meas, Yall, diffuse, update_first)
     n = belief.dim
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
@@ -681,3 +685,44 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
             x, P = _predict_arrays(x, P, dynamics)
     extra = (freeze(W), freeze(CM), freeze(CC)) if mix else (None, None, None)
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
+
+
+def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarray:
+    """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.kalman.diffuse_start`)."""
+    return np.array([diffuse_start(belief.trial(b), meas) for b in range(belief.n_trials)], dtype=bool)
+
+
+def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, diffuse: np.ndarray,
+                        update_first: bool) -> TrialsRun:
+    """:func:`run_filter_trials` where some trials start from a vague prior.
+
+    Each of those runs its first steps in the exact two-part form
+    (:func:`~wasserstein_est.kalman.run_diffuse_head`, as
+    :func:`~wasserstein_est.filtering.run_filter` does) and the rest in the
+    batched loop as a trial of its own; the other trials run batched
+    together.  The results are put back in trial order.
+    """
+    B, T = Yall.shape[:2]
+    n = belief.dim
+    means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
+    lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
+    measured[:] = ~np.isnan(Yall).all(axis=2)
+    rest = np.flatnonzero(~diffuse)
+    if rest.size:
+        sub = run_filter_trials(GaussianTrials._trusted(belief.means[rest], belief.covs[rest]), dynamics, meas,
+                                Yall[rest], update_first=update_first)
+        means[rest], covs[rest], lls[rest] = sub.means, sub.covs, sub.log_likelihoods
+    for b in np.flatnonzero(diffuse):
+        rows = [None if not measured[b, k] else Yall[b, k] for k in range(T)]
+        head = _retry(int(b), lambda b=b, rows=rows: run_diffuse_head(
+            belief.trial(b), lambda k: dynamics, lambda k: meas, rows, [None] * T, update_first))
+        k0 = head.start
+        posts = head.lists[1]
+        means[b, :k0] = [p.mean for p in posts]
+        covs[b, :k0] = [p.cov for p in posts]
+        lls[b, :k0] = head.lists[2]
+        if k0 < T:
+            tail = run_filter_trials(GaussianTrials._trusted(head.belief.mean[None], head.belief.cov[None]),
+                                     dynamics, meas, Yall[b:b + 1, k0:], update_first=update_first)
+            means[b, k0:], covs[b, k0:], lls[b, k0:] = tail.means[0], tail.covs[0], tail.log_likelihoods[0]
+    return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured))

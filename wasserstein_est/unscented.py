@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._validation import PSD_RTOL, SYMMETRY_RTOL, check_array
 from .linalg import psd_factor, symmetric_part
 
 #: The package's sigma-point parameters unless told otherwise.
@@ -86,14 +87,41 @@ def sigma_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
     return wm, wc, c
 
 
-def sqrt_factor(P: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor of each PSD matrix in ``P`` (n, n) or (M, n, n); eigen factor where Cholesky fails."""
+def sqrt_factor(P: np.ndarray, name: str = "cov") -> np.ndarray:
+    """Lower Cholesky factor of each PSD matrix in ``P`` (n, n) or (M, n, n); eigen factor where Cholesky fails.
+
+    Raises
+    ------
+    ValueError
+        Where Cholesky fails and the matrix is indefinite beyond round-off
+        (smallest eigenvalue below ``-PSD_RTOL`` times the largest), naming ``name``.
+    """
     try:
         return np.linalg.cholesky(P)
     except np.linalg.LinAlgError:
         if P.ndim == 2:
+            lam = np.linalg.eigvalsh(P)
+            if lam[0] < -PSD_RTOL * np.max(np.abs(lam)):
+                raise ValueError(f"{name} must be symmetric positive semi-definite; smallest eigenvalue "
+                                 f"{lam[0]:.3g}") from None
             return psd_factor(P)
-        return np.stack([sqrt_factor(Pi) for Pi in P])
+        return np.stack([sqrt_factor(Pi, f"{name}[{i}]") for i, Pi in enumerate(P)])
+
+
+def _check_moments(mean, cov) -> tuple[np.ndarray, np.ndarray]:
+    """``mean`` (n,) or (M, n) and ``cov`` (n, n) or (M, n, n): real, finite, matching, symmetric."""
+    mu = check_array(mean, "mean")
+    P = check_array(cov, "cov")
+    if mu.ndim not in (1, 2):
+        raise ValueError(f"mean must have shape (n,) or (M, n); got {mu.shape}")
+    if P.shape != (*mu.shape, mu.shape[-1]):
+        want = (*mu.shape, mu.shape[-1])
+        raise ValueError(f"cov must have shape {want} to match mean {mu.shape}; got {P.shape}")
+    asym = np.max(np.abs(P - np.swapaxes(P, -1, -2)))
+    if asym > SYMMETRY_RTOL * np.max(np.abs(P)):
+        raise ValueError(f"cov must be symmetric; max |P - P^T| = {asym:.3g} (relative "
+                         f"{asym / np.max(np.abs(P)):.3g} > {SYMMETRY_RTOL:g})")
+    return mu, P
 
 
 def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0):
@@ -115,13 +143,18 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta:
     Raises
     ------
     ValueError
-        If ``alpha``, ``beta`` or ``kappa`` is not finite, ``alpha`` is not
-        positive, or :math:`n + \kappa \le 0`.
+        If ``mean`` or ``cov`` is not real and finite, their shapes do not
+        match, ``cov`` is not symmetric positive semi-definite; if ``alpha``,
+        ``beta`` or ``kappa`` is not finite, ``alpha`` is not positive, or
+        :math:`n + \kappa \le 0`.
     """
+    mean, cov = _check_moments(mean, cov)
     n = mean.shape[-1]
     alpha, beta, kappa = check_unscented_params({"alpha": alpha, "beta": beta, "kappa": kappa}, n, "")
     wm, wc, c = sigma_weights(n, alpha, beta, kappa)
-    dirs = np.swapaxes(sqrt_factor(c * cov), -1, -2)  # row j: column j of the factor of (n + lambda) P
+    dirs = np.swapaxes(sqrt_factor(c * cov), -1, -2)
+    if not np.isfinite(dirs.sum()):
+        raise ValueError(f"cov is too large for the sigma points: (n + lambda) P = {c:.3g} P overflows float64")  # row j: column j of the factor of (n + lambda) P
     mu = mean[..., None, :]
     return np.concatenate([mu, mu + dirs, mu - dirs], axis=-2), wm, wc
 
