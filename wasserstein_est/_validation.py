@@ -384,10 +384,10 @@ def callback_output(value, name: str, size: int | None = None, shape: tuple | No
                          "return the real part if that is meant")
     if kind not in "biuf":
         try:
-            raw = np.array(raw, dtype=float)
-        except (TypeError, ValueError, OverflowError):
+            raw = _as_float_array(raw, name)
+        except ValueError as exc:
             raise ValueError(f"{name} must return real numbers; it returned {type(value).__name__} of dtype "
-                             f"{raw.dtype}") from None
+                             f"{raw.dtype} ({exc})") from None
     out = np.array(raw, dtype=float)
     want = int(np.prod(shape)) if shape is not None else size
     if want is not None and out.size != want:

@@ -100,7 +100,7 @@ class LinearDynamics(_Frozen):
         q_shape = np.shape(Q)
         if scalar and q_shape not in ((), (1,), (1, 1)) and len(q_shape) == 2 and q_shape[0] == q_shape[1]:
             k = q_shape[0]
-            raise ValueError(f"F must be an ({k}, {k}) matrix to match Q's shape {q_shape}; got a scalar F "
+            raise ValueError(f"F must have shape ({k}, {k}) to match Q's shape {q_shape}; got a scalar F "
                              f"(a scalar F is a one-state model; pass e.g. {Fm[0, 0]:g} * np.eye({k}))")
         Qm = _check_Q(Q, n)
         Bm = None

@@ -99,8 +99,32 @@ def sample_joint(prior, meas, n_samples: int, *, noise: GaussianMixture | None =
     """
     prior = as_mixture(prior)
     noise = check_sensor(prior, meas, noise)
+    check_sample_size(n_samples, prior.dim + 2 * meas.dim_meas, "n_samples")
     X, Y, _ = draw_joint(prior, meas, n_samples, noise, check_rng(rng))
     return X, Y
+
+
+#: The largest array of draws (bytes) the samplers allocate; larger requests are refused with their size.
+MAX_SAMPLE_BYTES = 2**33  # 8 GiB
+
+
+def check_sample_size(n_samples, width: int, name: str = "n_samples") -> int:
+    """``n_samples`` draws of ``width`` float64 values each must fit in :data:`MAX_SAMPLE_BYTES`.
+
+    Raises
+    ------
+    ValueError
+        If ``n_samples`` is not a positive integer or the draws would need
+        more memory than :data:`MAX_SAMPLE_BYTES`, with the size they need.
+    """
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"{name} must be a positive integer; got {n_samples!r}")
+    need = int(n_samples) * int(width) * 8
+    if need > MAX_SAMPLE_BYTES:
+        raise ValueError(f"{name} = {int(n_samples)} draws of {width} values need {need / 2**30:.3g} GiB "
+                         f"(more than the {MAX_SAMPLE_BYTES / 2**30:.3g} GiB limit, MAX_SAMPLE_BYTES); "
+                         f"draw at most {MAX_SAMPLE_BYTES // (8 * width)} at a time")
+    return int(n_samples)
 
 
 def draw_joint(prior: GaussianMixture, meas, n_samples: int, noise, gen: np.random.Generator):

@@ -43,7 +43,7 @@ from .distributions import Gaussian, GaussianMixture, _check_n_samples
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .errors import SolverFailedError
 from .linalg import cholesky_or_raise, symmetric_part
-from .unscented import unscented_transform
+from .unscented import check_unscented_params, unscented_transform
 
 PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
 
@@ -415,8 +415,8 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
         with np.errstate(over="ignore", invalid="ignore"):
             new_covs = symmetric_part(J @ covs @ np.swapaxes(J, -1, -2) + Q)
         return _like(belief, flow(means), new_covs)
-    opts = unscented_params or {}
-    out = [unscented_transform(flow, mu, P, **opts) for mu, P in zip(means, covs)]
+    alpha, beta, kappa = check_unscented_params(unscented_params, belief.dim)
+    out = [unscented_transform(flow, mu, P, alpha=alpha, beta=beta, kappa=kappa) for mu, P in zip(means, covs)]
     new_covs = symmetric_part(np.stack([P for _, P in out]) + Q)
     check_covariance(new_covs, "unscented predicted covariance (a negative sigma-point weight? check alpha, "
                                "beta, kappa)")

@@ -229,15 +229,17 @@ def _mixture_moments(w, means, covs):
     return mean, cov
 
 
-def _check_models(belief, dynamics=None, meas=None) -> None:
+def _check_models(belief, dynamics=None, meas=None, *, name: str = "belief", check_dynamics: bool = False,
+                  check_meas: bool = False) -> None:
+    """The batched path's argument checks; ``name`` is the belief argument's name (``prior`` for updates)."""
     if not isinstance(belief, (GaussianTrials, MixtureTrials)):
-        raise ValueError(f"belief must be a GaussianTrials or MixtureTrials; got {type(belief).__name__}")
-    if dynamics is not None:
+        raise ValueError(f"{name} must be a GaussianTrials or MixtureTrials; got {type(belief).__name__}")
+    if dynamics is not None or check_dynamics:
         if not isinstance(dynamics, LinearDynamics):
             raise ValueError(f"dynamics must be a LinearDynamics (the batched path is linear); "
                              f"got {type(dynamics).__name__}")
         dynamics.check_state_dim(belief.dim)
-    if meas is not None:
+    if meas is not None or check_meas:
         if not isinstance(meas, LinearMeasurement):
             raise ValueError(f"meas must be a LinearMeasurement (the batched path is linear); "
                              f"got {type(meas).__name__}")
@@ -467,7 +469,7 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
         or non-finite row of ``Y``, or any error of ``kalman_update`` for a
         trial (prefixed ``trial b:``).
     """
-    _check_models(prior, meas=meas)
+    _check_models(prior, meas=meas, name="prior", check_meas=True)
     if not isinstance(prior, GaussianTrials):
         raise ValueError(f"prior must be a GaussianTrials; got {type(prior).__name__}")
     Yv, measured = _measurement_rows(Y, prior.n_trials, meas.dim_meas)
@@ -517,7 +519,7 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
         or non-finite row of ``Y``, or any error of ``gsf_update`` for a
         trial (prefixed ``trial b:``).
     """
-    _check_models(prior, meas=meas)
+    _check_models(prior, meas=meas, name="prior", check_meas=True)
     if not isinstance(prior, MixtureTrials):
         raise ValueError(f"prior must be a MixtureTrials; got {type(prior).__name__}")
     Yv, measured = _measurement_rows(Y, prior.n_trials, meas.dim_meas)
@@ -568,7 +570,7 @@ def predict_trials(belief, dynamics: LinearDynamics):
     FloatingPointError
         If a predicted belief overflows float64 (as ``predict``).
     """
-    _check_models(belief, dynamics=dynamics)
+    _check_models(belief, dynamics=dynamics, check_dynamics=True)
     if isinstance(belief, GaussianTrials):
         m, P = _predict_arrays(belief.means, belief.covs, dynamics)
         return GaussianTrials._trusted(m, P)
@@ -635,7 +637,7 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         non-finite row (named ``ys[b, k]``), or an error of an update
         (prefixed ``trial b:``).
     """
-    _check_models(belief, dynamics=dynamics, meas=meas)
+    _check_models(belief, dynamics=dynamics, meas=meas, check_dynamics=True, check_meas=True)
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
     B, m = belief.n_trials, meas.dim_meas

@@ -152,7 +152,7 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta:
     n = mean.shape[-1]
     alpha, beta, kappa = check_unscented_params({"alpha": alpha, "beta": beta, "kappa": kappa}, n, "")
     wm, wc, c = sigma_weights(n, alpha, beta, kappa)
-    dirs = np.swapaxes(sqrt_factor(c * cov), -1, -2)
+    dirs = np.swapaxes(sqrt_factor(c * cov, f"{c:g} * cov (the spread n + lambda times cov)"), -1, -2)
     if not np.isfinite(dirs.sum()):
         raise ValueError(f"cov is too large for the sigma points: (n + lambda) P = {c:.3g} P overflows float64")  # row j: column j of the factor of (n + lambda) P
     mu = mean[..., None, :]

@@ -334,6 +334,10 @@ def fit_w2_map(
         N = _check_options(map_class, n_samples, holdout, ridge, solver, M, m)
         X, Y = sample_joint(prior, meas, N, noise=noise, rng=rng)
     else:
+        if not isinstance(samples, (tuple, list)) or len(samples) != 2:
+            raise ValueError(f"samples must be a pair (X, Y) of arrays (N, {n}) and (N, {m}); got "
+                             f"{type(samples).__name__}" + (f" of length {len(samples)}" if hasattr(samples, '__len__')
+                                                            else ""))
         X = check_array(samples[0], "samples[0]", shape=(None, n))
         Y = check_array(samples[1], "samples[1]", shape=(X.shape[0], m))
         _check_options(map_class, X.shape[0], holdout, ridge, solver, M, m)

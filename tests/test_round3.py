@@ -1,0 +1,179 @@
+"""Reliability round 3 (issue 19): one regression test per class of the fuzz and fault campaigns.
+
+Each test reproduces a class of failures with a case of the campaign and checks it against an
+independent reference (a fresh-buffer callback, an unscaled run, a closed form) or checks the error
+message names the argument.
+"""
+
+import numpy as np
+import pytest
+
+import wasserstein_est as we
+
+
+# -- callbacks ----------------------------------------------------------------------------------------
+
+def _rotation(x):
+    return np.array([np.cos(0.3) * x[0] - np.sin(0.3) * x[1] + 0.1 * x[0] ** 2, np.sin(0.3) * x[0] + np.cos(0.3) * x[1]])
+
+
+def test_callbacks_returning_a_reused_buffer_give_the_fresh_buffer_moments():
+    buf = np.empty(2)
+
+    def reusing(x):  # writes into one buffer (CasADi cannot trace it: evaluated point by point)
+        buf[:] = _rotation(np.asarray(x, dtype=float))
+        return buf
+
+    belief = we.Gaussian([0.5, -0.2], [[0.3, 0.1], [0.1, 0.2]])
+    Q = 0.01 * np.eye(2)
+    fresh = we.predict(belief, we.NonlinearDynamics(lambda x: _rotation(np.asarray(x, dtype=float)), Q, 2,
+                                                    jacobian=lambda x: np.eye(2)))
+    got = we.predict(belief, we.NonlinearDynamics(reusing, Q, 2, jacobian=lambda x: np.eye(2)))
+    np.testing.assert_allclose(got.mean, fresh.mean, rtol=1e-13)
+    np.testing.assert_allclose(got.cov, fresh.cov, rtol=1e-13)
+    out = np.empty(1)
+
+    def g_reusing(x):
+        out[0] = float(x[0]) ** 2 + float(x[1])
+        return out
+
+    jac = lambda x: np.array([[2.0 * float(x[0]), 1.0]])  # noqa: E731
+    post = we.kalman_update(belief, we.NonlinearMeasurement(g_reusing, [[0.1]], 2, jacobian=jac), [0.4])
+    ref = we.kalman_update(belief, we.NonlinearMeasurement(lambda x: np.array([float(x[0]) ** 2 + float(x[1])]),
+                                                           [[0.1]], 2, jacobian=jac), [0.4])
+    np.testing.assert_allclose(post.cov, ref.cov, rtol=1e-13)
+    np.testing.assert_allclose(post.mean, ref.mean, rtol=1e-13)
+
+
+@pytest.mark.parametrize("make, pattern", [
+    (lambda: we.NonlinearDynamics(lambda x: np.array([1j, 0.0]) + 0 * float(x[0]), np.eye(2), 2),
+     "f must return real numbers; it returned complex"),
+    (lambda: we.NonlinearDynamics(lambda x: "abc" + str(float(x[0])), np.eye(2), 2), "f must return real numbers"),
+    (lambda: we.NonlinearMeasurement(lambda x: [None] if float(x[0]) > -1 else 0, [[1.0]], 2,
+                                     jacobian=lambda x: np.zeros((1, 2))), "g must return real numbers"),
+])
+def test_wrong_type_callback_returns_name_the_callback(make, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        make()
+
+
+def test_wrong_callback_returns_at_evaluation_name_the_callback():
+    belief = we.Gaussian([0.5, -0.2], np.eye(2))
+    broken = []
+
+    def f(x):  # right at construction, then nine values
+        return np.zeros(9) if broken else np.zeros(2) + float(x[0])
+
+    dyn = we.NonlinearDynamics(f, np.eye(2), 2, jacobian=lambda x: np.eye(2))
+    broken.append(True)
+    with pytest.raises(ValueError, match=r"f must return 2 values; it returned 9 values"):
+        we.predict(belief, dyn)
+    dyn = we.NonlinearDynamics(lambda x: _rotation(np.asarray(x, dtype=float)), np.eye(2), 2,
+                               jacobian=lambda x: "I" + str(float(x[0])))
+    with pytest.raises(ValueError, match="jacobian must return real numbers"):
+        we.predict(belief, dyn, method="first-order")
+
+
+def test_residual_returning_nan_has_its_own_message():
+    meas = we.NonlinearMeasurement(lambda x: x[0], [[0.1]], 2, residual=lambda a, b: np.asarray(a) * np.nan)
+    with pytest.raises(ValueError, match=r"residual\(a, b\) returned nan"):
+        we.kalman_update(we.Gaussian([0.0, 0.0], np.eye(2)), meas, [0.3])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_user_update_with_non_finite_log_likelihood_is_refused(bad):
+    class Out:
+        def __init__(self, post):
+            self.posterior, self.log_likelihood = post, bad
+
+    def update(prior, meas, y):
+        return Out(we.kalman_update(prior, meas, y))
+
+    dyn, meas = we.LinearDynamics(np.eye(1), [[0.1]]), we.LinearMeasurement([[1.0]], [[1.0]])
+    with pytest.raises(ValueError, match=r"log-likelihood of .* at step 0; an update's log_likelihood must be "
+                                         r"a finite float"):
+        we.run_filter(we.Gaussian([0.0], [[1.0]]), dyn, meas, [[0.1], [0.2]], update=update)
+
+
+# -- validation ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mean, cov, pattern", [
+    (np.zeros(2), [[1.0, 2.0], [0.0, 1.0]], "cov must be symmetric"),
+    (np.zeros(2), [[1.0, 0.0], [0.0, -1.0]], "must be symmetric positive semi-definite; smallest eigenvalue -2"),
+    (np.zeros(2), [[1.0, 0.0], [0.0, np.nan]], r"cov must be finite; cov\[1, 1\] is nan"),
+    (np.zeros(2), np.eye(2) + 0j, "cov must be real; got a complex array"),
+    ([0.0, np.inf], np.eye(2), "mean must be finite"),
+    (np.zeros(3), np.eye(2), r"cov must have shape \(3, 3\) to match mean \(3,\)"),
+])
+def test_sigma_points_validates(mean, cov, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        we.sigma_points(mean, cov)
+
+
+def test_sigma_points_of_a_valid_prior_unchanged():
+    pts, wm, wc = we.sigma_points(np.array([1.0, 2.0]), np.diag([4.0, 9.0]))
+    # alpha = 1, kappa = 0: chi_{+-i} = mu +- sqrt(n) L e_i, W = 1 / (2n)
+    np.testing.assert_allclose(pts[1], [1.0 + 2.0 * np.sqrt(2.0), 2.0], rtol=1e-15)
+    np.testing.assert_allclose(pts[4], [1.0, 2.0 - 3.0 * np.sqrt(2.0)], rtol=1e-15)
+    np.testing.assert_allclose(wm[1:], 0.25)
+
+
+@pytest.mark.parametrize("ys, pattern", [
+    (np.array([[1.0 + 1.0j]]), "ys must be real; got a complex array"),
+    (np.array([[1.0], [None]], dtype=object), r"ys\[1\] must hold real numbers; got None inside"),
+    (np.array([[1.0, None]], dtype=object), r"ys\[0\] must hold real numbers; got None inside"),
+])
+def test_run_filter_refuses_complex_and_none_inside_rows(ys, pattern):
+    meas = we.LinearMeasurement(np.eye(ys.shape[1], 2), np.eye(ys.shape[1]))
+    with pytest.raises(ValueError, match=pattern):
+        we.run_filter(we.Gaussian([0.0, 0.0], np.eye(2)), we.LinearDynamics(np.eye(2), np.eye(2)), meas, ys)
+
+
+def test_messages_name_the_right_argument():
+    with pytest.raises(ValueError, match=r"F must have shape \(2, 2\) to match Q's shape \(2, 2\); got a scalar F"):
+        we.LinearDynamics(0.9, np.eye(2))
+    g = we.Gaussian([0.0, 0.0], np.eye(2))
+    trials = we.GaussianTrials.repeat(g, 2)
+    with pytest.raises(ValueError, match="prior must be a GaussianTrials"):
+        we.kalman_update_trials(g, we.LinearMeasurement([[1.0, 0.0]], [[1.0]]), [[1.0], [1.0]])
+    with pytest.raises(ValueError, match="meas must be a LinearMeasurement .*; got NoneType"):
+        we.kalman_update_trials(trials, None, [[1.0], [1.0]])
+    with pytest.raises(ValueError, match="dynamics must be a LinearDynamics .*; got NoneType"):
+        we.run_filter_trials(trials, None, None, np.zeros((2, 3, 1)))
+    dyn = we.NonlinearDynamics(lambda x: np.array([x[0] + 0.1 * x[1], x[1]]), 0.01 * np.eye(2), 2)
+    with pytest.raises(ValueError, match="unscented_params has unknown key"):
+        we.predict(g, dyn, unscented_params={"lambda": 1.0})
+    lm = we.LinearMeasurement([[1.0, 0.0]], [[1.0]])
+    for bad in ({"X": 1}, [np.zeros((10, 2))], np.zeros((2, 10, 2))):
+        with pytest.raises(ValueError, match=r"samples must be a pair \(X, Y\)"):
+            we.fit_w2_map(g, lm, samples=bad)
+    with pytest.raises(ValueError, match=r"n_samples = 10000000000 draws of 4 values need 298 GiB"):
+        we.sample_joint(g, lm, 10**10)
+
+
+@pytest.mark.parametrize("option, value", [("reg_covar", -1.0), ("n_init", 0), ("max_iter", 1.5), ("tol", "1"),
+                                           ("init_params", "x")])
+def test_predict_monte_carlo_em_options_name_the_option(option, value):
+    g = we.Gaussian([0.0, 0.0], np.eye(2))
+    with pytest.raises(ValueError, match=f"^{option} must be"):
+        we.predict_monte_carlo(g, we.LinearDynamics(np.eye(2), np.eye(2)), n_samples=100, n_components=2,
+                               **{option: value})
+
+
+# -- units of the Monte Carlo prediction ---------------------------------------------------------------
+
+def test_predict_monte_carlo_does_not_depend_on_units():
+    # the same cloud in units s: the prediction must be s x (means) and s^2 x (covariances) of the unit one.
+    # Reference: the unit-scale run.  Before, reg_covar = 1e-6 was absolute: 7.7e17 relative at s = 1e-12.
+    F, Q = np.array([[1.0, 0.1], [0.0, 1.0]]), np.diag([0.01, 0.02])
+    mix = we.GaussianMixture([0.4, 0.6], [[-1.0, 0.0], [1.0, 0.5]], [0.2 * np.eye(2), 0.3 * np.eye(2)])
+    base = we.predict_monte_carlo(mix, we.LinearDynamics(F, Q), n_samples=2000, n_components=2, rng=3).mixture
+    for s in (1e-12, 1e-6, 1e6, 1e12):
+        m = we.GaussianMixture(mix.weights, mix.means * s, mix.covs * s * s)
+        got = we.predict_monte_carlo(m, we.LinearDynamics(F, Q * s * s), n_samples=2000, n_components=2,
+                                     rng=3).mixture
+        # tolerance: the draws scale by s to round-off only; reg_covar acts in units of the power of two 2^k
+        # nearest the std, which differs from s by a factor c in [2^-1/2, 2^1/2]: (c^2 - 1) 1e-6 / 0.2 ~ 5e-6
+        np.testing.assert_allclose(got.covs / (s * s), base.covs, rtol=2e-5)
+        np.testing.assert_allclose(got.means / s, base.means, rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(got.weights, base.weights, rtol=2e-5)
