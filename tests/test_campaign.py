@@ -125,7 +125,7 @@ def test_resume_rejects_every_bad_line_moves_it_aside_and_reruns_its_trial(tmp_p
     assert sorted(CALLS) == [2, 3, 4]  # the rejected trials, and only those, ran again
     assert [r["values"] for r in recs] == [expected_values(cfg, t) for t in range(5)]
     assert len(messages) == 1 and messages[0].startswith("9 bad line(s) of ")
-    for reason in ("line 3: trial 2 is incomplete: 1 of 3 steps", "line 4: trial 0 appears again",
+    for reason in ("line 3: trial 2 is incomplete: 1 of 3 steps", "line 4: trial 0 fails its checksum",
                    "line 5: trial -1 is outside 0 .. 4", "line 6: trial 3 belongs to another campaign",
                    "line 7: trial 3 belongs to another campaign"):
         assert reason in messages[0], reason
@@ -279,3 +279,72 @@ def test_ctrl_c_as_a_record_is_written_counts_that_record(tmp_path, monkeypatch,
         stop.set()
     lines = (tmp_path / "out" / engine.TRIALS_FILE).read_text().splitlines()
     assert info.value.done == len(lines) == 1
+
+
+# -- record integrity (issue 19): checksums, bit rot, duplicates, records without checksum -----------------
+
+def _lines_of(path):
+    return path.read_bytes().split(b"\n")[:-1]
+
+
+def test_every_record_carries_the_checksum_of_its_payload(tmp_path):
+    recs = run(Toy(seed=9), tmp_path)
+    for rec in recs:
+        payload = {k: v for k, v in rec.items() if k != "checksum"}
+        # by hand: SHA-256 of the canonical JSON of everything but the checksum
+        want = hashlib.sha256(json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+        assert rec["checksum"] == want
+    assert [json.loads(line) for line in _lines_of(tmp_path / "trials.jsonl")] == recs
+
+
+def test_a_bit_rotted_record_is_rejected_and_its_trial_rerun(tmp_path):
+    cfg = Toy(seed=10)
+    run(cfg, tmp_path)
+    lines = _lines_of(tmp_path / "trials.jsonl")
+    rec = json.loads(lines[2])
+    text = json.dumps(rec["values"])
+    digit = next(i for i, ch in enumerate(text) if ch in "123456789")
+    rotted_values = json.loads(text[:digit] + str(int(text[digit]) % 9 + 1) + text[digit + 1:])
+    assert rotted_values != rec["values"]  # one digit changed: still valid JSON, same structure
+    lines[2] = json.dumps({**rec, "values": rotted_values}).encode()
+    (tmp_path / "trials.jsonl").write_bytes(b"\n".join(lines) + b"\n")
+    messages = []
+    CALLS.clear()
+    recs = run(cfg, tmp_path, resume=True, notify=messages.append)
+    assert CALLS == [rec["trial"]]
+    assert [r["values"] for r in recs] == [expected_values(cfg, t) for t in range(4)]
+    assert f"line 3: trial {rec['trial']} fails its checksum" in messages[0]
+
+
+def test_duplicates_of_a_trial_are_not_kept_blindly_the_rerun_decides(tmp_path):
+    cfg = Toy(seed=11)
+    run(cfg, tmp_path)
+    lines = _lines_of(tmp_path / "trials.jsonl")
+    original = json.loads(lines[0])
+    forged = {k: v for k, v in original.items() if k != "checksum"}
+    forged["values"] = [[0.5]] * cfg.steps
+    forged["checksum"] = engine.record_checksum(forged)  # a valid record, but not trial 0's result
+    (tmp_path / "trials.jsonl").write_bytes(b"\n".join([json.dumps(forged).encode(), *lines]) + b"\n")
+    messages = []
+    CALLS.clear()
+    recs = run(cfg, tmp_path, resume=True, notify=messages.append)
+    assert CALLS == [0]  # rerun, although both records of trial 0 were valid
+    assert recs[0]["values"] == expected_values(cfg, 0) and recs[0]["checksum"] == original["checksum"]
+    assert "trial 0 appears 2 times (lines 1, 2); none is kept" in messages[0]
+    assert messages[1].startswith("trial 0 had 2 records in trials.jsonl (lines 1, 2); its rerun matches line 2")
+    rejected = _lines_of(tmp_path / "trials.rejected.jsonl")
+    assert sorted(json.loads(r)["values"] for r in rejected) == sorted([forged["values"], original["values"]])
+
+
+def test_records_without_a_checksum_are_rerun_not_trusted(tmp_path):
+    cfg = Toy(seed=12)
+    run(cfg, tmp_path)
+    old = [{k: v for k, v in json.loads(line).items() if k != "checksum"} for line in _lines_of(tmp_path / "trials.jsonl")]
+    old[1]["values"] = [[7.0]] * cfg.steps  # an old record that is wrong cannot be detected but by rerunning
+    (tmp_path / "trials.jsonl").write_bytes(b"".join(json.dumps(r).encode() + b"\n" for r in old))
+    messages = []
+    CALLS.clear()
+    recs = run(cfg, tmp_path, resume=True, notify=messages.append)
+    assert sorted(CALLS) == [0, 1, 2, 3]
+    assert [r["values"] for r in recs] == [expected_values(cfg, t) for t in range(4)]
+    assert "line 1: trial 0 has no checksum" in messages[0]

@@ -16,9 +16,21 @@ What is guaranteed
   included).  On resume each line is validated: UTF-8 JSON object, ``trial`` an
   integer in range, one record per trial, matching fingerprint, and the
   experiment's own ``validate(config, record)`` (e.g. all steps present).  A
-  line that fails -- torn by a kill, undecodable bytes, another seed, a
-  duplicate -- is reported, moved verbatim to ``trials.rejected.jsonl`` and its
-  trial is run again.
+  line that fails -- torn by a kill, undecodable bytes, another seed -- is
+  reported, moved verbatim to ``trials.rejected.jsonl`` and its trial is run
+  again.
+- *Nothing changed after it was written is trusted.*  Every record carries a
+  ``checksum`` next to its ``fingerprint`` (:func:`record_checksum`: a hash of
+  its payload, trial and fingerprint included).  A record whose content no
+  longer matches it (one digit changed by bit rot or an edit, still valid
+  JSON) is rejected and its trial rerun.  Records written before records
+  carried checksums (no ``checksum`` field) cannot be verified: they are
+  rejected the same way and their trials rerun (the old lines are kept
+  verbatim in ``trials.rejected.jsonl``).
+- *No duplicate is kept blindly.*  When a trial has more than one valid
+  record, none is kept: all go to ``trials.rejected.jsonl``, the trial is
+  rerun, and ``notify`` names the line its result matches (or says that none
+  does); the rerun's record is kept.
 - *One campaign per folder.*  An exclusive ``fcntl.flock`` on ``campaign.lock``
   (which holds the owner's pid) refuses a second concurrent campaign; a lock
   left by a dead process is reported and taken over.
@@ -116,6 +128,18 @@ def fingerprint(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def record_checksum(record: dict) -> str:
+    """SHA-256 (16 hex digits) of a record's payload: its canonical JSON without the ``checksum`` field.
+
+    The payload includes ``trial`` and ``fingerprint``, so a record cannot be
+    moved to another trial or campaign either; floats are written by their
+    shortest round-trip repr, so a record read back gives the same checksum.
+    """
+    payload = {k: v for k, v in record.items() if k != "checksum"}
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 # --------------------------------------------------------------------------- reading and validating records
 
 
@@ -125,6 +149,8 @@ class TrialsFile:
 
     records: dict  #: trial -> record, the valid ones
     rejected: list  #: (line number, raw bytes, reason) of every other line
+    #: trial -> [(line number, record)] of trials with more than one valid record (none of them is kept)
+    duplicates: dict = dataclasses.field(default_factory=dict)
 
 
 def _check_record(rec, n_trials: int, fp: str | None, validate, config) -> str | None:
@@ -142,6 +168,13 @@ def _check_record(rec, n_trials: int, fp: str | None, validate, config) -> str |
             validate(config, rec)
         except (ValueError, KeyError, TypeError, IndexError) as exc:
             return f"trial {t} is incomplete: {exc}"
+    if fp is not None:
+        if "checksum" not in rec:
+            return (f"trial {t} has no checksum (written before records carried one, or edited); it is rerun "
+                    "rather than trusted")
+        if rec["checksum"] != record_checksum(rec):
+            return (f"trial {t} fails its checksum (stored {rec['checksum']!r}, content gives "
+                    f"{record_checksum(rec)!r}): the line was changed after it was written")
     return None
 
 
@@ -171,7 +204,7 @@ def scan_trials(path, *, n_trials: int | None = None, fp: str | None = None, val
         data = path.read_bytes() if path.exists() else b""
     except OSError as exc:
         raise CampaignError(f"cannot read {path}: {exc.strerror or exc}") from None
-    records, rejected = {}, []
+    records, rejected, valid = {}, [], {}
     lines = data.split(b"\n")
     for no, raw in enumerate(lines, 1):
         if no == len(lines):  # after the final newline: empty, or a line torn by a kill
@@ -190,13 +223,22 @@ def scan_trials(path, *, n_trials: int | None = None, fp: str | None = None, val
             rejected.append((no, raw, f"not JSON ({exc})"))
             continue
         reason = _check_record(rec, n_trials, fp, validate, config)
-        if reason is None and rec["trial"] in records:
-            reason = f"trial {rec['trial']} appears again (the first record is kept)"
         if reason is None:
-            records[rec["trial"]] = rec
+            valid.setdefault(rec["trial"], []).append((no, raw, rec))
         else:
             rejected.append((no, raw, reason))
-    return TrialsFile(records, rejected)
+    duplicates = {}
+    for t, found in valid.items():
+        if len(found) == 1:
+            records[t] = found[0][2]
+            continue
+        lines_ = ", ".join(str(no) for no, _, _ in found)
+        for no, raw, _ in found:
+            rejected.append((no, raw, f"trial {t} appears {len(found)} times (lines {lines_}); none is kept: the "
+                                      "trial is rerun and the record that matches is named"))
+        duplicates[t] = [(no, rec) for no, _, rec in found]
+    rejected.sort(key=lambda item: item[0])
+    return TrialsFile(records, rejected, duplicates)
 
 
 def read_trials(path) -> dict[int, dict]:
@@ -378,7 +420,8 @@ def _read_saved_config(out: Path) -> tuple[dict, int | None]:
         raise CampaignError(f"cannot resume {out}: cannot read {CONFIG_FILE}: {exc.strerror or exc}") from None
 
 
-def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, validate, fp: str, notify):
+def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, validate, fp: str, notify,
+             duplicates: dict):
     trials_path = out / TRIALS_FILE
     for name in (TRIALS_FILE, CONFIG_FILE):
         p = out / name
@@ -414,6 +457,7 @@ def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, valida
             notify(f"{len(scanned.rejected)} bad line(s) of {trials_path} moved to {REJECTED_FILE} and their "
                    f"trials will be rerun: {reasons}{more}")
         done = scanned.records
+        duplicates.update(scanned.duplicates)
     elif force:
         for name in (TRIALS_FILE, CONFIG_FILE, REJECTED_FILE):
             try:
@@ -467,7 +511,22 @@ def _stamp(rec, trial: int, fp: str) -> dict:
         raise CampaignError(f"the trial function must return a dict; trial {trial} returned {type(rec).__name__}")
     if rec.get("trial", trial) != trial:
         raise CampaignError(f"the trial function returned trial {rec.get('trial')!r} for trial {trial}")
-    return {**rec, "trial": trial, "fingerprint": fp}
+    stamped = {k: v for k, v in rec.items() if k != "checksum"}
+    stamped.update(trial=trial, fingerprint=fp)
+    # the checksum of the record as it will be read back (JSON round trip: tuples become lists)
+    stamped = json.loads(json.dumps(stamped, allow_nan=True))
+    return {**stamped, "checksum": record_checksum(stamped)}
+
+
+def _duplicate_verdict(t: int, rec: dict, found: list, trials_path: Path) -> str:
+    """The one-line report on a trial that had several valid records, once it has been rerun."""
+    match = [no for no, old in found if old.get("checksum") == rec["checksum"]]
+    lines_ = ", ".join(str(no) for no, _ in found)
+    if match:
+        return (f"trial {t} had {len(found)} records in {trials_path.name} (lines {lines_}); its rerun matches "
+                f"line {match[0]}, which is kept (the others are in {REJECTED_FILE})")
+    return (f"trial {t} had {len(found)} records in {trials_path.name} (lines {lines_}); its rerun matches none "
+            f"of them and is kept (they are in {REJECTED_FILE})")
 
 
 # --------------------------------------------------------------------------- Dask
@@ -565,7 +624,7 @@ def run_campaign(
         Saved as ``config.json``; its hash is the campaign's :func:`fingerprint`.
     trial_fn : callable
         ``trial_fn(config, trial) -> dict`` of JSON data; module-level (picklable) for workers.
-        The engine adds ``"trial"`` and ``"fingerprint"`` to each record.
+        The engine adds ``"trial"``, ``"fingerprint"`` and ``"checksum"`` to each record.
     n_trials : int
         Number of trials.
     out : path
@@ -617,7 +676,8 @@ def run_campaign(
                 state = "not running" if not lock.stale_pid.isdigit() or not _pid_alive(int(lock.stale_pid)) \
                     else "running but not holding the lock"
                 notify(f"took over a stale lock of {out} left by pid {lock.stale_pid} ({state})")
-            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify)
+            duplicates: dict = {}
+            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify, duplicates)
             todo = [t for t in range(n_trials) if t not in done]
             trials_path = out / TRIALS_FILE
             if progress is not None:
@@ -625,6 +685,8 @@ def run_campaign(
 
             def finish(rec, t):
                 rec = _stamp(rec, t, fp)
+                if t in duplicates:
+                    notify(_duplicate_verdict(t, rec, duplicates.pop(t), trials_path))
                 # written and counted under one SIGINT block: a Ctrl-C delivered as the block ends
                 # must find the trial both on disk and in the count the interrupt message reports
                 with _sigint_deferred():
