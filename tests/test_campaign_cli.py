@@ -142,3 +142,27 @@ def test_a_read_only_folder_is_a_one_line_error_and_its_campaign_is_kept(tmp_pat
         assert duffing(disk / "new") == 2
         assert one_error_line(capsys) == f"cannot create results folder {disk / 'new'}: read-only file system"
         assert (disk / "out" / "trials.jsonl").read_bytes() == before
+
+
+def test_ctrl_c_while_the_summary_and_figures_are_written_is_one_line(tmp_path, capsys, monkeypatch):
+    import wasserstein_est.experiments.duffing.report as report
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "write_outputs", interrupted)
+    assert duffing(tmp_path) == 130
+    assert one_error_line(capsys) == (f"interrupted; the finished trials are kept in {tmp_path} "
+                                      "(rerun with --resume to write the summary and figures)")
+    assert len((tmp_path / "trials.jsonl").read_text().splitlines()) == 1
+
+
+def test_ctrl_c_before_a_campaign_starts_is_one_line(capsys, monkeypatch):
+    import wasserstein_est.cli as cli
+
+    def interrupted_parser():  # as a SIGINT while the command line is parsed (before any handler)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted_parser)
+    assert cli.main(["duffing"]) == 130
+    assert capsys.readouterr().err == "wasserstein-est: interrupted\n"

@@ -387,8 +387,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    """The command line; Ctrl-C anywhere in it (before a campaign starts, or while its summary and figures
+    are written) is one line on stderr and exit status 130, never a traceback."""
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except KeyboardInterrupt:
+        parsed = locals().get("args")
+        prog = " ".join(["wasserstein-est", *([parsed.command] if getattr(parsed, "command", None) else [])])
+        out = getattr(parsed, "out", None)
+        kept = (f"; the finished trials are kept in {out} (rerun with --resume to write the summary and "
+                "figures)") if out is not None else ""
+        print(f"{prog}: interrupted{kept}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
