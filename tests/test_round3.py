@@ -177,3 +177,80 @@ def test_predict_monte_carlo_does_not_depend_on_units():
         np.testing.assert_allclose(got.covs / (s * s), base.covs, rtol=2e-5)
         np.testing.assert_allclose(got.means / s, base.means, rtol=2e-5, atol=2e-5)
         np.testing.assert_allclose(got.weights, base.weights, rtol=2e-5)
+
+
+# -- extremes (round-1 rerun) ----------------------------------------------------------------------------
+
+_A2 = np.array([[1.2, 0.3], [-0.4, 0.9]])
+P2 = _A2 @ _A2.T + np.eye(2)
+
+
+@pytest.mark.parametrize("a, b", [(1.0, 1e-150), (1.0, 1e150), (1e-75, 1e-75), (1e150, 1e150), (1e150, 1.0),
+                                  (1e-150, 1.0)])
+def test_linear_map_programs_are_right_at_extreme_scales(a, b):
+    # the unit problem in state units a and measurement units b: P a^2, C b / a, R b^2, so H -> H a / b and
+    # the objective -> a^2 x; reference: the unit-scale program and closed form (eq. (H)).  Before, C = 1e-150,
+    # R = 1e-300 (a = 1, b = 1e-150) said "optimal" with the objective 57 % off.
+    C, R = np.array([[1.0, 0.5]]), np.array([[0.5]])
+    unit = we.solve_kalman_w2(we.Gaussian([1.0, 2.0], P2), we.LinearMeasurement(C, R))
+    res = we.solve_kalman_w2(we.Gaussian([a, 2.0 * a], P2 * a * a), we.LinearMeasurement(C * (b / a), R * b * b))
+    assert res.status == "optimal"
+    np.testing.assert_allclose(res.H * (b / a), unit.H, rtol=1e-7)
+    np.testing.assert_allclose(res.objective / (a * a), unit.objective, rtol=1e-7)
+    np.testing.assert_allclose(res.reference_objective / (a * a), unit.reference_objective, rtol=1e-12)
+    mix = we.GaussianMixture([0.5, 0.5], [[1.0, 2.0], [0.0, 0.0]], [P2, 2 * P2])
+    unit_bound = we.solve_gsf_bound(mix, we.LinearMeasurement(C, R))
+    bound = we.solve_gsf_bound(we.GaussianMixture(mix.weights, mix.means * a, mix.covs * a * a),
+                               we.LinearMeasurement(C * (b / a), R * b * b))
+    np.testing.assert_allclose(bound.H * (b / a), unit_bound.H, rtol=1e-7)
+    np.testing.assert_allclose(bound.objective / (a * a), unit_bound.objective, rtol=1e-7)
+
+
+def test_an_optimal_status_with_a_wrong_objective_is_refused(monkeypatch):
+    from wasserstein_est.errors import SolverFailedError
+    from wasserstein_est.programs import linear_map
+
+    real = linear_map.LinearMapW2Program.solve
+
+    def off(self, *args, **kwargs):  # a solver that says "optimal" 1e-3 above the optimum
+        out = real(self, *args, **kwargs)
+        return {**out, "objective": out["objective"] * (1 + 1e-3)}
+
+    monkeypatch.setattr(linear_map.LinearMapW2Program, "solve", off)
+    with pytest.raises(SolverFailedError, match=r"status .optimal. .* \(relative gap 0.001 > 1e-06\); the answer is "
+                                                "not used"):
+        we.solve_kalman_w2(we.Gaussian([1.0, 2.0], P2), we.LinearMeasurement([[1.0, 0.5]], [[0.5]]))
+
+
+@pytest.mark.parametrize("sP, sC, sR", [(1e-150, 1.0, 1.0), (1.0, 1e-150, 1e-300)])
+def test_ngsf_reaches_the_analytic_optimum_at_extreme_scales(sP, sC, sR):
+    # was "Solve_Succeeded" 13 % above the optimum at P ~ 1e-150 (and a fallback at C = 1e-150)
+    from wasserstein_est.programs.ngsf import ngsf_update
+
+    mix = we.GaussianMixture([0.5, 0.5], [[1.0, 2.0], [0.0, 0.5]], [P2 * sP, 2 * P2 * sP])
+    meas = we.LinearMeasurement(np.array([[1.0, 0.5]]) * sC, [[0.5 * sR]])
+    res = ngsf_update(mix, meas, [float(meas.C[0] @ mix.means[0]) + 0.3 * np.sqrt(sR)])
+    value, _ = we.ngsf_analytic_optimum(mix, meas)
+    assert res.success and not res.fallback
+    assert abs(res.objective / value - 1.0) < 1e-6
+
+
+def test_gain_update_at_extreme_scales_equals_exact_fractions():
+    from fractions import Fraction
+
+    def exact(P, C, R, H):  # (I - HC) P (I - HC)^T + H R H^T in rational arithmetic
+        fr = lambda a: [[Fraction(float(v)) for v in r] for r in np.atleast_2d(a)]  # noqa: E731
+        mm = lambda A, B: [[sum(A[i][k] * B[k][j] for k in range(len(B))) for j in range(len(B[0]))]  # noqa: E731
+                           for i in range(len(A))]
+        tr = lambda A: [list(r) for r in zip(*A)]  # noqa: E731
+        HC = mm(fr(H), fr(C))
+        G = [[Fraction(int(i == j)) - HC[i][j] for j in range(len(HC))] for i in range(len(HC))]
+        X = mm(mm(G, fr(P)), tr(G))
+        Y = mm(mm(fr(H), fr(R)), tr(fr(H)))
+        return np.array([[float(a + b) for a, b in zip(r, q)] for r, q in zip(X, Y)])
+
+    C, R, H = np.array([[1.0, 0.5]]), np.array([[0.5]]), np.array([[0.7], [-0.2]])
+    for sP, sR, sH in [(1e-150, 1e150, 1.0), (1e-150, 1e150, 1e-150), (1e150, 1e-150, 1e-75), (1e-300, 1.0, 1e-150)]:
+        post = we.gain_update(we.Gaussian([0.0, 0.0], P2 * sP), we.LinearMeasurement(C, R * sR), [0.0], H * sH)
+        ref = exact(P2 * sP, C, R * sR, H * sH)
+        assert np.max(np.abs(post.cov - ref) / np.abs(ref)) < 1e-12

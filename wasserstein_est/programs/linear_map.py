@@ -314,10 +314,12 @@ def solve_kalman_w2(
     centre = orthogonal and _mean_swamps(prior.mean[None], spread_eff[None])
     mean = np.zeros(n) if centre else prior.mean
     s = _unit(float(np.max(np.abs(mean))), *(np.sqrt(float(np.max(np.abs(a)))) for a in
-              (prior.cov, meas.R, spread_eff, np.zeros(1) if X is None else X)))
+              (prior.cov, spread_eff, np.zeros(1) if X is None else X)))
+    u = _measurement_unit(meas.C[None], prior.cov[None], meas.R[None])
+    Cs = meas.C * (s / u)  # y / u = (C s / u)(x / s) + n / u: exact (powers of two)
     try:
         prior_s = Gaussian(mean / s, prior.cov / s / s)
-        meas_s = LinearMeasurement(meas.C, meas.R / s / s)
+        meas_s = LinearMeasurement(Cs, meas.R / u / u)
         S = joint_second_moment(prior_s, meas_s, estimate_cov=None if spread is None else spread / s / s,
                                 cross_moment=None if X is None else X / s / s)
     except ValueError as exc:
@@ -326,18 +328,47 @@ def solve_kalman_w2(
                              f"{np.max(np.abs(prior.mean)):.3g})") from None
         raise exc
     prog = get_program(1, n, m, rebuild=rebuild)
-    prog.set_data(psd_factor(S)[None], meas.C)
+    prog.set_data(psd_factor(S)[None], Cs)
     out = prog.solve(solver, **solver_options)
-    out["objective"] = out["objective"] * s * s
     if orthogonal:
-        G_ref, H_ref = (a[0] for a in kalman_maps_closed_form(prior.cov[None], meas.C, meas.R))
+        G_ref, H_ref = (a[0] for a in kalman_maps_closed_form(prior_s.cov[None], Cs, meas_s.R))
         ref_name = "closed form, eqs. (H), (G)"
     else:
-        G_ref, H_ref = normal_equations_gains(S, meas.C)
+        G_ref, H_ref = normal_equations_gains(S, Cs)
         ref_name = "normal equations"
-    ref_obj = linear_map_cost(G_ref, H_ref, meas.C, S) * s * s
-    extras = {"reference": ref_name, "G_reference": G_ref, "H_reference": H_ref, "scale": s, "centred": bool(centre)}
-    return _result(out, out["G"][0], out["H"][0], G_ref, H_ref, ref_obj, solver, extras)
+    ref_obj = linear_map_cost(G_ref, H_ref, Cs, S)
+    _check_accuracy(out, ref_obj, solver)
+    out["objective"] = out["objective"] * s * s
+    H, H_ref = out["H"][0] * (s / u), H_ref * (s / u)  # gains back in the user's units
+    extras = {"reference": ref_name, "G_reference": G_ref, "H_reference": H_ref, "scale": s,
+              "measurement_scale": u, "centred": bool(centre)}
+    return _result(out, out["G"][0], H, G_ref, H_ref, ref_obj * s * s, solver, extras)
+
+
+#: The solver's objective must be within this relative distance of the reference (closed form or normal
+#: equations, on the same scaled data): Clarabel's tight tolerances give ~1e-12; a status "optimal" with an
+#: objective 15 % or 57 % off (seen at C = 1e-150 before the measurement was scaled) is refused.
+OBJECTIVE_RTOL = 1e-6
+
+
+def _check_accuracy(out: dict, ref_obj: float, solver: str) -> None:
+    """SolverFailedError (status "inaccurate") when an "optimal" objective is not the reference's."""
+    gap = abs(out["objective"] - ref_obj)
+    if not gap <= OBJECTIVE_RTOL * max(abs(ref_obj), 1e-300):
+        raise SolverFailedError(
+            f"solver {solver} returned status {out['status']!r} with objective {out['objective']:.10g} on the scaled "
+            f"data, but the reference optimum is {ref_obj:.10g} (relative gap {gap / max(abs(ref_obj), 1e-300):.2g} "
+            f"> {OBJECTIVE_RTOL:g}); the answer is not used", "inaccurate")
+
+
+def _measurement_unit(C: np.ndarray, covs: np.ndarray, R: np.ndarray) -> float:
+    r"""A power of two of the measurement's size, :math:`\sqrt{\max(|C P C^T|, |R|)}` over the components."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        CPC = np.einsum("kij,kjl,kml->kim", C, covs, C)
+    size = float(np.max(np.abs(CPC))) if np.all(np.isfinite(CPC)) else np.inf
+    if not np.isfinite(size):  # C P C^T overflows: the size from the factors' magnitudes
+        return _unit(float(np.max(np.abs(C))) * np.sqrt(float(np.max(np.abs(covs)))), np.sqrt(float(np.max(np.abs(R)))))
+    return _unit(np.sqrt(size), np.sqrt(float(np.max(np.abs(R)))))
 
 
 def solve_gsf_bound(
@@ -416,14 +447,18 @@ def solve_gsf_bound(
     covs = prior_mixture.covs
     centre = _mean_swamps(prior_mixture.means, covs)
     means = np.zeros_like(prior_mixture.means) if centre else prior_mixture.means
-    s = _unit(float(np.max(np.abs(means))), np.sqrt(float(np.max(np.abs(covs)))), np.sqrt(float(np.max(np.abs(R)))))
-    S = np.stack([joint_second_moment(Gaussian(means[i] / s, covs[i] / s / s), LinearMeasurement(C[i], R[i] / s / s))
+    s = _unit(float(np.max(np.abs(means))), np.sqrt(float(np.max(np.abs(covs)))))
+    u = _measurement_unit(C, covs, R)
+    Cs, Rs, covs_s = C * (s / u), R / u / u, covs / s / s  # exact (powers of two)
+    S = np.stack([joint_second_moment(Gaussian(means[i] / s, covs_s[i]), LinearMeasurement(Cs[i], Rs[i]))
                   for i in range(M)])
     prog = get_program(M, n, m, rebuild=rebuild)
-    prog.set_data(psd_factor(S), C)
+    prog.set_data(psd_factor(S), Cs)
     out = prog.solve(solver, **solver_options)
+    G_ref, H_ref = kalman_maps_closed_form(covs_s, Cs, Rs)
+    ref_obj = float(sum(linear_map_cost(G_ref[i], H_ref[i], Cs[i], S[i]) for i in range(M)))
+    _check_accuracy(out, ref_obj, solver)
     out["objective"] = out["objective"] * s * s
-    G_ref, H_ref = kalman_maps_closed_form(prior_mixture.covs, C, R)
-    ref_obj = float(sum(linear_map_cost(G_ref[i], H_ref[i], C[i], S[i]) for i in range(M))) * s * s
-    return _result(out, out["G"], out["H"], G_ref, H_ref, ref_obj, solver,
-                   {"reference": "closed form, eqs. (Hi), (Gi)", "scale": s, "centred": centre})
+    return _result(out, out["G"], out["H"] * (s / u), G_ref, H_ref * (s / u), ref_obj * s * s, solver,
+                   {"reference": "closed form, eqs. (Hi), (Gi)", "scale": s, "measurement_scale": u,
+                    "centred": centre})

@@ -420,12 +420,18 @@ def ngsf_update(
     lam0 = gsf.posterior.weights
     K = gsf.gains
     logw_ref = np.maximum(gsf.log_weights, np.log(_KL_FLOOR))
-    # Units: the solver sees P_i / s^2 and R_i / s^2 with s^2 a power of two of their size (exact);
-    # the gains are unchanged by this and the tolerances, which are absolute, mean the same at any scale.
+    # Units: the solver sees the state in units s (P_i / s^2, s^2 a power of two of the size of P) and the
+    # measurement in units u (C_i s / u, R_i / u^2, u^2 a power of two of the size of C P C^T and R), all
+    # exact; its gains are H_i u / s, and the tolerances, which are absolute, mean the same at any scale.
     C_i, R_i = per_component(M, gsf.C, gsf.R)
-    s2 = power_of_two_scale(float(np.max(np.abs(prior_mixture.covs))), float(np.max(np.abs(R_i))))
-    p = sym.pack_p(prior_mixture.covs / s2, C_i, R_i / s2, logw_ref, float(trust_region or 0.0))
-    x0 = sym.pack_x(K, lam0)
+    s = power_of_two_scale(np.sqrt(float(np.max(np.abs(prior_mixture.covs)))))
+    with np.errstate(over="ignore", invalid="ignore"):
+        CPC = np.einsum("kij,kjl,kml->kim", C_i, prior_mixture.covs, C_i)
+    size = float(np.max(np.abs(CPC))) if np.all(np.isfinite(CPC)) else np.finfo(float).max
+    u = power_of_two_scale(np.sqrt(size), np.sqrt(float(np.max(np.abs(R_i)))))
+    ratio = s / u
+    p = sym.pack_p(prior_mixture.covs / s / s, C_i * ratio, R_i / u / u, logw_ref, float(trust_region or 0.0))
+    x0 = sym.pack_x(K / ratio, lam0)
     lbx = np.concatenate([np.full(M * n * m, -np.inf), np.zeros(M)])
     ubx = np.concatenate([np.full(M * n * m, np.inf), np.ones(M)])
     if trust_region == 0:
@@ -442,6 +448,7 @@ def ngsf_update(
             x, status, iters, success = x0, f"error: {type(exc).__name__}: {exc}", 0, False
     elapsed = time.perf_counter() - t0
     gains, lam = sym.unpack_x(x)
+    gains = gains * ratio  # back in the user's units
     finite = bool(np.all(np.isfinite(gains)) and np.all(np.isfinite(lam)))
     sum_err = float(abs(np.sum(lam) - 1.0)) if finite else float("inf")
     if success and finite and sum_err <= WEIGHT_SUM_TOL:
