@@ -254,3 +254,39 @@ def test_gain_update_at_extreme_scales_equals_exact_fractions():
         post = we.gain_update(we.Gaussian([0.0, 0.0], P2 * sP), we.LinearMeasurement(C, R * sR), [0.0], H * sH)
         ref = exact(P2 * sP, C, R * sR, H * sH)
         assert np.max(np.abs(post.cov - ref) / np.abs(ref)) < 1e-12
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e-150, 1e150, 1e300, 1e307])
+def test_reduce_mixture_does_not_depend_on_units(scale):
+    # reference: the unit-scale reduction (the merges are homogeneous, Runnalls' cost scale-free); at 1e300 the
+    # 2 x 2 determinants overflowed (w2_cost 2.4e142 instead of 0.64) and at 1e308 "this is a bug" was raised
+    base = we.GaussianMixture([0.3, 0.3, 0.4], [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]],
+                              np.stack([np.eye(2), 2 * np.eye(2), np.diag([1.0, 3.0])]))
+    unit = we.reduce_mixture(base, 2)
+    got = we.reduce_mixture(we.GaussianMixture(base.weights, base.means * np.sqrt(scale), base.covs * scale), 2)
+    np.testing.assert_allclose(got.mixture.covs / scale, unit.mixture.covs, rtol=1e-14)
+    np.testing.assert_allclose(got.mixture.weights, unit.mixture.weights, rtol=1e-14)
+    np.testing.assert_allclose(got.w2_cost / np.sqrt(scale), unit.w2_cost, rtol=1e-9)
+
+
+def test_reduce_and_batch_updates_beyond_float64_are_clear_errors():
+    far = we.GaussianMixture([0.3, 0.3, 0.4], [[0.0, 0.0], [1e200, 1e200], [2e200, 0.0]], np.stack([np.eye(2)] * 3))
+    with pytest.raises(ValueError, match="a merged component's covariance is beyond float64"):
+        we.reduce_mixture(far, 2)
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[1.0]])
+    for call in (lambda: we.kalman_update_batch(we.Gaussian([0.0, 0.0], 1e308 * np.eye(2)), meas, [[1.0], [2.0]]),
+                 lambda: we.gsf_update_batch(we.GaussianMixture([0.5, 0.5], [[0.0, 0.0], [1.0, 0.0]],
+                                                                [1e308 * np.eye(2)] * 2), meas, [[1.0], [2.0]])):
+        with pytest.raises(ValueError, match=r"the update overflowed float64 \(the innovation covariance"):
+            call()
+
+
+@pytest.mark.parametrize("k", [1e-300, 1e-310, 1e-315])
+def test_w2_mixture_on_subnormal_covariances(k):
+    # reference: the unit-scale distance times sqrt(k) (the data scale exactly by powers of two inside)
+    def pair(k):
+        a = we.GaussianMixture([0.5, 0.5], [[0.0, 0.0], [np.sqrt(k), 0.0]], [np.eye(2) * k, np.diag([2.0, 1.0]) * k])
+        b = we.GaussianMixture([0.3, 0.7], [[0.0, 0.0], [0.0, np.sqrt(k)]], [np.eye(2) * 3 * k, np.eye(2) * k])
+        return a, b
+
+    np.testing.assert_allclose(we.w2_mixture(*pair(k)) / np.sqrt(k), we.w2_mixture(*pair(1.0)), rtol=1e-9)

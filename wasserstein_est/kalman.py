@@ -600,11 +600,15 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
     gains (M, n, m), post_covs (M, n, n), post_means (T, M, n), log_likelihoods (T, M),
     squared Mahalanobis distances (T, M)
     """
-    S = innovation_covariance(covs, C, R)
+    with np.errstate(over="ignore", invalid="ignore"):
+        S = innovation_covariance(covs, C, R)
+    _check_finite_update("the innovation covariance C P C^T + R", S)
     L = cholesky_or_raise(S, name, indexed=covs.shape[0] > 1)
     CP = C @ covs
-    gains = np.swapaxes(chol_solve(L, CP), -1, -2)
-    post_covs = joseph_covariance(covs, gains, C, R)
+    with np.errstate(over="ignore", invalid="ignore"):
+        gains = np.swapaxes(chol_solve(L, CP), -1, -2)
+        post_covs = joseph_covariance(covs, gains, C, R)
+    _check_finite_update("the gain or the posterior covariance", gains, post_covs)
     predicted = np.einsum("...jk,...k->...j", C, means)
     if offsets is not None:
         predicted = predicted + offsets
@@ -613,7 +617,9 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
     maha = np.sum(z**2, axis=1).T  # (T, M)
     m = C.shape[-2]
     loglik = -0.5 * (maha + chol_logdet(L)[None] + m * _LOG_2PI)
-    post_means = means[None] + np.einsum("ijk,tik->tij", gains, nu)
+    with np.errstate(over="ignore", invalid="ignore"):
+        post_means = means[None] + np.einsum("ijk,tik->tij", gains, nu)
+    _check_finite_update("the posterior mean", post_means)
     return gains, post_covs, post_means, loglik, maha
 
 

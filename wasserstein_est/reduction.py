@@ -30,6 +30,7 @@ import numpy as np
 from .distributions import GaussianMixture
 from .linalg import symmetric_part
 from .errors import SolverFailedError
+from .wasserstein import power_of_two_scale
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,40 @@ class _PairCosts:
             self._refresh(i)
 
 
+#: Covariances whose largest entry lies in this range are reduced as they are; others are divided by a
+#: power of two t^2 of their size first (exact; the merges are homogeneous and Runnalls' cost does not
+#: change), so that 2 x 2 determinants neither overflow (1e308) nor underflow.
+_BENIGN = (1e-100, 1e100)
+
+
+def _unit_of(covs: np.ndarray) -> float:
+    """1, or a power of two t with covs / t^2 of order one when the covariances are outside :data:`_BENIGN`."""
+    top = float(np.max(np.abs(covs)))
+    if _BENIGN[0] <= top <= _BENIGN[1]:
+        return 1.0
+    return power_of_two_scale(np.sqrt(top))
+
+
+def _merge_down(w, mu, P, logdet, max_components: int):
+    """Merge the cheapest pair (Runnalls' cost) until at most ``max_components`` remain (arrays updated in place)."""
+    n_merged = 0
+    n_active = w.shape[0]
+    if n_active <= max_components:
+        return w, mu, P, 0
+    active = np.ones(n_active, dtype=bool)
+    costs = _PairCosts(w, mu, P, logdet)
+    while n_active > max_components:
+        a, b = costs.cheapest()
+        wab, mab, Pab = _merge(w[a], mu[a], P[a], w[b : b + 1], mu[b : b + 1], P[b : b + 1])
+        w[a], mu[a], P[a] = wab[0], mab[0], Pab[0]
+        logdet[a] = _logdet(Pab[0])
+        active[b] = False
+        costs.merged(a, b, active, w, mu, P, logdet)
+        n_active -= 1
+        n_merged += 1
+    return w[active], mu[active], P[active], n_merged
+
+
 def _check_reduce_args(mixture, max_components, prune_below) -> float:
     if not isinstance(mixture, GaussianMixture):
         raise ValueError(
@@ -227,26 +262,21 @@ def reduce_mixture(mixture: GaussianMixture, max_components: int, *, prune_below
     if not np.any(keep):
         raise ValueError(f"prune_below={prune_below} removes every component (largest weight {mixture.weights.max():.3g})")
     w = mixture.weights[keep] / mixture.weights[keep].sum()
-    mu, P = mixture.means[keep].copy(), mixture.covs[keep].copy()
+    t = _unit_of(mixture.covs[keep])
+    mu, P = mixture.means[keep] / t, mixture.covs[keep] / t / t  # exact: t is a power of two
     sign, _ = np.linalg.slogdet(P)
     if np.any(sign <= 0):
         raise ValueError("reduce_mixture needs positive-definite covariances; a component covariance is singular")
     logdet = _logdet(P)
-    n_merged = 0
-    n_active = w.shape[0]
-    if n_active > max_components:
-        active = np.ones(n_active, dtype=bool)
-        costs = _PairCosts(w, mu, P, logdet)
-        while n_active > max_components:
-            a, b = costs.cheapest()
-            wab, mab, Pab = _merge(w[a], mu[a], P[a], w[b : b + 1], mu[b : b + 1], P[b : b + 1])
-            w[a], mu[a], P[a] = wab[0], mab[0], Pab[0]
-            logdet[a] = _logdet(Pab[0])
-            active[b] = False
-            costs.merged(a, b, active, w, mu, P, logdet)
-            n_active -= 1
-            n_merged += 1
-        w, mu, P = w[active], mu[active], P[active]
+    with np.errstate(over="ignore", invalid="ignore"):  # a merge beyond float64 is reported below
+        w, mu, P, n_merged = _merge_down(w, mu, P, logdet, max_components)
+        mu, P = mu * t, P * t * t
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(P))):
+        raise ValueError(
+            "reduce_mixture: a merged component's covariance is beyond float64 (the merge adds the spread of the "
+            f"means, here up to {float(np.ptp(mixture.means, axis=0).max()):.3g} apart, squared); rescale the units or "
+            "keep more components"
+        )
     reduced = GaussianMixture._trusted(w / w.sum(), mu, P)
     status = "optimal"
     if n_merged == 0 and np.all(keep):
