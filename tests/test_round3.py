@@ -290,3 +290,30 @@ def test_w2_mixture_on_subnormal_covariances(k):
         return a, b
 
     np.testing.assert_allclose(we.w2_mixture(*pair(k)) / np.sqrt(k), we.w2_mixture(*pair(1.0)), rtol=1e-9)
+
+
+# -- runaways: time-varying linear models run the fast Kalman loop ---------------------------------------
+
+def test_time_varying_linear_kalman_equals_the_step_by_step_loop():
+    # reference: predict + kalman_step by hand, step by step (the general functions)
+    rng = np.random.default_rng(7)
+    T = 40
+    F0, Q = np.array([[1.0, 0.1], [0.0, 1.0]]), 0.01 * np.eye(2)
+    dyns = [we.LinearDynamics(F0 * (1 + 0.01 * np.sin(k)), Q * (1 + k % 3)) for k in range(T)]
+    sensors = [we.LinearMeasurement([[1.0, 0.1 * (k % 2)]], [[0.5 + 0.1 * (k % 4)]]) for k in range(T)]
+    ys = [None if k % 7 == 3 else rng.normal(size=1) for k in range(T)]
+    prior = we.Gaussian([0.0, 1.0], np.eye(2))
+    for dynamics, meas in ((dyns, sensors), (lambda k: dyns[k % 3], sensors), (dyns, lambda k: sensors[0])):
+        run = we.run_filter(prior, dynamics, meas, ys)
+        b, lls = prior, []
+        for k in range(T):
+            b = we.predict(b, dynamics[k] if isinstance(dynamics, list) else dynamics(k))
+            if ys[k] is not None:
+                step = we.kalman_step(b, meas[k] if isinstance(meas, list) else meas(k), ys[k])
+                b = step.posterior
+                lls.append(step.log_likelihood)
+            else:
+                lls.append(0.0)
+            np.testing.assert_allclose(run.covs[k], b.cov, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(run.means[k], b.mean, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(run.log_likelihoods, lls, rtol=1e-12, atol=1e-15)

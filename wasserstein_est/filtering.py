@@ -323,11 +323,12 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         if head.start == T:
             return _filter_run(*head.lists, rows)
     start = 0 if head is None else head.start
-    if (upd is kalman_step and type(belief) is Gaussian and type(dynamics) is LinearDynamics
-            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
-            and belief.dim == dynamics.dim_state == meas.dim_state
+    linear = None
+    if (upd is kalman_step and type(belief) is Gaussian and controls is None and predict_method in (None, "exact")
             and not opts and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
-        run = _run_linear_kalman(belief, dynamics, meas, rows[start:], update_first, **update_kwargs)
+        linear = _linear_schedule(belief.dim, dynamics, meas, dyn_at, meas_at, start, T, update_first)
+    if linear is not None:
+        run = _run_linear_kalman(belief, *linear, rows[start:], update_first, **update_kwargs)
         if head is None:
             return run
         return _filter_run([*head.lists[0], *run.priors], [*head.lists[1], *run.posteriors],
@@ -389,10 +390,37 @@ def _check_kalman_options(covariance_form: str = "joseph", linearization: str = 
 _REUSE_LIMIT = 256
 
 
-def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+def _linear_schedule(n: int, dynamics, meas, dyn_at, meas_at, start: int, T: int, update_first: bool):
+    """``(dynamics per step, sensors per step)`` from step ``start`` when every model is linear with state
+    dimension ``n``, else None.
+
+    Constant models give one-model lists repeated; sequences and callables are evaluated once here
+    (validated by the schedules: the same errors as the general loop), and a callable's models are then
+    handed to the general loop as they are if one is not linear.  With ``update_first`` the last step's
+    dynamics are not used (nor asked for).
+    """
+    steps = range(start, T)
+    if type(dynamics) is LinearDynamics:
+        dyns = [dynamics] * len(steps)
+    else:
+        dyns = [dyn_at(k) if not (update_first and k == T - 1) else None for k in steps]
+    sensors = [meas] * len(steps) if type(meas) is LinearMeasurement else [meas_at(k) for k in steps]
+    if not all(d is None or (type(d) is LinearDynamics and d.dim_state == n) for d in dyns):
+        return None
+    if not all(type(m) is LinearMeasurement and m.dim_state == n for m in sensors):
+        return None
+    return dyns, sensors
+
+
+#: Distinct models (a time-varying schedule's) whose predictions and covariance parts the linear Kalman
+#: loop keeps for reuse; steps with further models are computed without reuse.
+_MODEL_LIMIT = 64
+
+
+def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                        update_first: bool, *, covariance_form: str = "joseph", linearization: str = "unscented",
                        unscented_params: dict | None = None) -> FilterRun:
-    """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Kalman update.
+    """:func:`run_filter` for a Gaussian, linear dynamics and sensors (per step) and the Kalman update.
 
     The same recursion as the general loop, on arrays validated once: the
     prediction :math:`F x`, :math:`F P F^T + Q` inline and the update by the
@@ -409,64 +437,80 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     prediction and each distinct prior covariance's covariance part (gain,
     innovation and posterior covariances) are kept, by their bytes, up to
     :data:`_REUSE_LIMIT` of each, and a repeat reuses them: only the mean is
-    updated, and the numbers are those of recomputing, bit for bit.
+    updated, and the numbers are those of recomputing, bit for bit.  A
+    time-varying schedule keeps them per model object (up to
+    :data:`_MODEL_LIMIT` models): a schedule that returns the same few
+    models reuses them too.
     """
     if any(r is not None for r in rows):  # the general loop checks these at its first update
-        check_linearization(meas, linearization)
+        check_linearization(sensors[0], linearization)
         if covariance_form not in ("joseph", "standard"):
             raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
-    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
-    FT = F.T
     T = len(rows)
     priors, posts, lls, results = [None] * T, [None] * T, [0.0] * T, [None] * T
-    predicted, parts = {}, {}  # covariance bytes -> predicted covariance / covariance part (None: declined)
+    caches: dict = {}  # id(model) -> (model, {covariance bytes -> prediction / covariance part (None: declined)})
     user_errstate = np.geterr()
 
-    def step_predict(b: Gaussian) -> Gaussian:
+    def cache_of(model) -> dict | None:
+        entry = caches.get(id(model))
+        if entry is not None and entry[0] is model:  # the model is held here, so its id is not reused
+            return entry[1]
+        if len(caches) >= _MODEL_LIMIT:
+            return None
+        caches[id(model)] = (model, {})
+        return caches[id(model)][1]
+
+    def step_predict(b: Gaussian, dyn: LinearDynamics) -> Gaussian:
         # not checked finite here: a non-finite prediction makes the kernel decline, and the step then
         # calls checked (the general prediction raises its own error); an unmeasured step checks too
+        predicted = cache_of(dyn)
         key = b.cov.tobytes()
-        P = predicted.get(key)
+        P = None if predicted is None else predicted.get(key)
+        F = dyn.F
         if P is None:
-            P = F @ b.cov @ FT
+            P = F @ b.cov @ F.T
             P += P.T
             P *= 0.5
-            P += Q
-            if len(predicted) < _REUSE_LIMIT:
+            P += dyn.Q
+            if predicted is not None and len(predicted) < _REUSE_LIMIT:
                 predicted[key] = P
-        return Gaussian._wrap(b.mean @ FT, P)
+        return Gaussian._wrap(b.mean @ F.T, P)
 
-    def checked(prior: Gaussian, before: Gaussian) -> None:
+    def checked(prior: Gaussian, before: Gaussian, dyn: LinearDynamics) -> None:
         if not np.isfinite(prior.mean.sum() + prior.cov.sum()):
             with np.errstate(**user_errstate):
-                predict(before, dynamics)  # raises as the general loop does
+                predict(before, dyn)  # raises as the general loop does
 
     src = None  # the belief the current prior was predicted from (None: the validated initial belief)
+    src_dyn = None
     with np.errstate(all="ignore"):  # the kernel declines on non-finite
         for k in range(T):
+            meas = sensors[k]
+            C, R = meas.C, meas.R
             if not update_first:
-                src, belief = belief, step_predict(belief)
+                src, src_dyn, belief = belief, dyns[k], step_predict(belief, dyns[k])
             prior = belief
             if rows[k] is None:
                 if src is not None:
-                    checked(prior, src)
+                    checked(prior, src, src_dyn)
                 post = prior
             else:
                 try:
                     y = _fast_y(rows[k], meas)
                 except ValueError as exc:
                     raise ValueError(f"ys[{k}]: {exc}") from None
+                parts = cache_of(meas)
                 key = prior.cov.tobytes()
-                if key in parts:
+                if parts is not None and key in parts:
                     part = parts[key]
                 else:
                     part = _fast_covariance_part(prior.cov, C, R, covariance_form)
-                    if len(parts) < _REUSE_LIMIT:
+                    if parts is not None and len(parts) < _REUSE_LIMIT:
                         parts[key] = part
                 moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)
                 if moved is None:  # outside the kernel's range: the guarded general update
                     if src is not None:
-                        checked(prior, src)
+                        checked(prior, src, src_dyn)
                     with np.errstate(**user_errstate):
                         res = kalman_step(prior, meas, y, covariance_form=covariance_form,
                                           linearization=linearization, unscented_params=unscented_params)
@@ -480,7 +524,7 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
             posts[k] = post
             belief = post
             if update_first and k < T - 1:
-                src, belief = post, step_predict(post)
+                src, src_dyn, belief = post, dyns[k], step_predict(post, dyns[k])
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))
