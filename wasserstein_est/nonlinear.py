@@ -51,7 +51,7 @@ from ._validation import callback_output, as_square, check_array, check_measurem
 from .distributions import _Frozen
 from .linalg import symmetric_part
 from .measurement import LinearMeasurement
-from .unscented import check_unscented_params, sigma_points
+from .unscented import check_unscented_params, sigma_points_unchecked
 
 #: Largest state dimension of a nonlinear sensor: g is traced with a CasADi symbol of that
 #: length (and the unscented linearization uses 2n + 1 sigma points per component).
@@ -365,7 +365,7 @@ def linearize(meas: NonlinearMeasurement, means: np.ndarray, covs: np.ndarray,
         offsets = vals - np.einsum("imn,in->im", jacs, means)
         return ComponentModels(jacs, np.broadcast_to(meas.R, (M, m, m)).copy(), offsets, method)
     # statistical linear regression on the sigma points (FilterPy's and Stone Soup's)
-    pts, wm, wc = sigma_points(means, covs, alpha=alpha, beta=beta, kappa=kappa)  # (M, 2n + 1, n)
+    pts, wm, wc = sigma_points_unchecked(means, covs, alpha=alpha, beta=beta, kappa=kappa)  # (M, 2n + 1, n)
     Y = meas.g(pts.reshape(-1, n)).reshape(M, 2 * n + 1, m)
     ybar = meas.weighted_mean(Y, wm)
     dY = meas.residual(Y, ybar[:, None, :])

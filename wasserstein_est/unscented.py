@@ -149,6 +149,13 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta:
         :math:`n + \kappa \le 0`.
     """
     mean, cov = _check_moments(mean, cov)
+    return sigma_points_unchecked(mean, cov, alpha=alpha, beta=beta, kappa=kappa)
+
+
+def sigma_points_unchecked(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta: float = 2.0,
+                           kappa: float = 0.0):
+    """:func:`sigma_points` on arrays the caller has validated (a belief's moments): only the parameters
+    and the factor are checked."""
     n = mean.shape[-1]
     alpha, beta, kappa = check_unscented_params({"alpha": alpha, "beta": beta, "kappa": kappa}, n, "")
     wm, wc, c = sigma_weights(n, alpha, beta, kappa)
@@ -189,7 +196,7 @@ def unscented_transform(fn, mean: np.ndarray, cov: np.ndarray, *, alpha: float =
     mean : ndarray (n',)
     cov : ndarray (n', n')
     """
-    pts, wm, wc = sigma_points(mean, cov, alpha=alpha, beta=beta, kappa=kappa)
+    pts, wm, wc = sigma_points_unchecked(mean, cov, alpha=alpha, beta=beta, kappa=kappa)
     out = fn(pts)
     mu = wm @ out if mean_fn is None else mean_fn(out, wm)
     d = out - mu if residual_fn is None else residual_fn(out, mu)
