@@ -339,7 +339,8 @@ def test_duplicates_of_a_trial_are_not_kept_blindly_the_rerun_decides(tmp_path):
 def test_records_without_a_checksum_are_rerun_not_trusted(tmp_path):
     cfg = Toy(seed=12)
     run(cfg, tmp_path)
-    old = [{k: v for k, v in json.loads(line).items() if k != "checksum"} for line in _lines_of(tmp_path / "trials.jsonl")]
+    lines = _lines_of(tmp_path / "trials.jsonl")
+    old = [{k: v for k, v in json.loads(line).items() if k != "checksum"} for line in lines]
     old[1]["values"] = [[7.0]] * cfg.steps  # an old record that is wrong cannot be detected but by rerunning
     (tmp_path / "trials.jsonl").write_bytes(b"".join(json.dumps(r).encode() + b"\n" for r in old))
     messages = []

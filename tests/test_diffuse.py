@@ -151,3 +151,15 @@ def test_run_filter_trials_diffuse_equals_exact_fractions(scale):
                            ys[1])
     np.testing.assert_allclose(run.covs[1], single.covs, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(run.log_likelihoods[1], single.log_likelihoods, rtol=1e-12)
+
+
+def test_run_filter_diffuse_singular_non_diagonal_prior():
+    # P0 = 1e50 v v^T: rank one, not diagonal (the eigen factor's round-off column is dropped)
+    F, Q = np.array([[1.0, 1.0], [0.0, 1.0]]), 0.01 * np.eye(2)
+    C, R = np.array([[1.0, 0.0]]), np.array([[0.5]])
+    P0 = 1e50 * np.outer([1.0, 2.0], [1.0, 2.0])
+    ys = np.array([[0.3], [0.5], [0.9], [1.4]])
+    means, covs, lls = exact_filter([0.0, 0.0], P0, [(F, Q, C, R)] * 4, ys)
+    run = we.run_filter(we.Gaussian([0.0, 0.0], P0), we.LinearDynamics(F, Q), we.LinearMeasurement(C, R), ys)
+    assert np.all(_rel(run.covs, covs) < TOL)
+    np.testing.assert_allclose(run.log_likelihoods, lls, rtol=TOL)

@@ -14,7 +14,8 @@ import wasserstein_est as we
 # -- callbacks ----------------------------------------------------------------------------------------
 
 def _rotation(x):
-    return np.array([np.cos(0.3) * x[0] - np.sin(0.3) * x[1] + 0.1 * x[0] ** 2, np.sin(0.3) * x[0] + np.cos(0.3) * x[1]])
+    c, s = np.cos(0.3), np.sin(0.3)
+    return np.array([c * x[0] - s * x[1] + 0.1 * x[0] ** 2, s * x[0] + c * x[1]])
 
 
 def test_callbacks_returning_a_reused_buffer_give_the_fresh_buffer_moments():

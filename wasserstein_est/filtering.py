@@ -273,10 +273,25 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
 
     Notes
     -----
-    A Gaussian belief with constant :class:`LinearDynamics`, a constant
-    :class:`LinearMeasurement` and ``update="kalman"`` runs a fast loop on
+    A Gaussian belief with :class:`LinearDynamics`, :class:`LinearMeasurement`
+    (constant, or a schedule of them) and ``update="kalman"`` runs a fast loop on
     arrays validated once (equal to the general loop to round-off; any step
     outside its benign range runs the general, guarded functions).
+
+    Vague priors.  With the Kalman update, a Gaussian prior that is vague
+    against the sensor (a whitened sensor row sees a variance 1e4 times its
+    noise, or the prior's variances span 1e8:
+    :func:`~wasserstein_est.kalman.diffuse_start`), e.g. ``P0 = 1e16 * P``,
+    starts in the exact two-part form :math:`\kappa A A^T + P_*`
+    (:func:`~wasserstein_est.kalman.run_diffuse_head`, Koopman and Durbin's
+    univariate diffuse treatment with no :math:`1/\kappa` term dropped), so the
+    filter equals the exact one at the finite prior (to ~1e-15 at
+    :math:`10^{16}`..:math:`10^{100}`; the plain recursion was off by 2 at 1e16).
+    Limit: a diffuse direction whose variance is below 1e-24 of the largest
+    within a non-diagonal prior is taken for round-off.
+
+    The update's ``log_likelihood`` must be a finite float or None: a NaN or
+    inf from a user update is refused (ValueError naming the step).
 
     Examples
     --------

@@ -711,6 +711,9 @@ def diffuse_split(prior: Gaussian) -> DiffuseBelief:
     else:
         Ps = np.zeros_like(P)
         A = _psd_root(P / kappa)
+        norms = np.sqrt(np.sum(A * A, axis=0))
+        # a singular prior's eigen factor has columns at round-off: below P's own rounding (eps |P|), dropped
+        A = A[:, norms > np.sqrt(np.finfo(float).eps) * norms.max()]
     return DiffuseBelief(prior.mean.copy(), np.array(A, dtype=float), Ps, kappa)
 
 
