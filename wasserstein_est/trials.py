@@ -34,12 +34,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from ._validation import check_array, check_covariance, check_weights, freeze
 from .distributions import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
 from .dynamics import LinearDynamics
 from .gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from .kalman import _FAST_RANGE, diffuse_start, joseph_covariance, kalman_step, run_diffuse_head
+from .kalman import _FAST_RANGE, DIFFUSE_RATIO, joseph_covariance, kalman_step, run_diffuse_head
 from .linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
 from .prediction import predict
@@ -690,8 +691,17 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
 
 
 def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarray:
-    """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.kalman.diffuse_start`)."""
-    return np.array([diffuse_start(belief.trial(b), meas) for b in range(belief.n_trials)], dtype=bool)
+    """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.kalman.diffuse_start`, batched)."""
+    try:
+        L = np.linalg.cholesky(meas.R)
+    except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion (as diffuse_start)
+        return np.zeros(belief.n_trials, dtype=bool)
+    Cw = solve_triangular(L, meas.C, lower=True)
+    seen = np.einsum("ij,bjk,ik->bi", Cw, belief.covs, Cw).max(axis=1)
+    d = np.diagonal(belief.covs, axis1=-2, axis2=-1)
+    top = d.max(axis=1)
+    low = np.where(d > 0, d, np.inf).min(axis=1)
+    return (seen >= DIFFUSE_RATIO) | (np.isfinite(low) & (top >= DIFFUSE_RATIO**2 * low))
 
 
 def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, diffuse: np.ndarray,
