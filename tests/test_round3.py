@@ -318,3 +318,15 @@ def test_time_varying_linear_kalman_equals_the_step_by_step_loop():
             np.testing.assert_allclose(run.covs[k], b.cov, rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(run.means[k], b.mean, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(run.log_likelihoods, lls, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("mean", [1e12, 1e200])
+def test_unscented_update_refuses_a_spread_below_the_means_resolution(mean):
+    # at |x| = 1e200 the sigma points equalled the mean and the update returned the prior (91 % off);
+    # reference for the resolvable case: the same update about the origin (the sensor is shift-covariant)
+    meas = we.NonlinearMeasurement(lambda x: x[0] + 0.1 * x[1] ** 2, [[1.0]], 2)
+    with pytest.raises(ValueError, match="the sigma points cannot resolve the spread"):
+        we.kalman_update(we.Gaussian([mean, 0.0], np.eye(2)), meas, [mean])
+    near = we.kalman_update(we.Gaussian([1e6, 0.0], np.eye(2)), meas, [1e6])
+    origin = we.kalman_update(we.Gaussian([0.0, 0.0], np.eye(2)), meas, [0.0])
+    np.testing.assert_allclose(near.cov, origin.cov, rtol=1e-9)

@@ -159,11 +159,35 @@ def sigma_points_unchecked(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 
     n = mean.shape[-1]
     alpha, beta, kappa = check_unscented_params({"alpha": alpha, "beta": beta, "kappa": kappa}, n, "")
     wm, wc, c = sigma_weights(n, alpha, beta, kappa)
+    # row j: column j of the factor of (n + lambda) P
     dirs = np.swapaxes(sqrt_factor(c * cov, f"{c:g} * cov (the spread n + lambda times cov)"), -1, -2)
     if not np.isfinite(dirs.sum()):
-        raise ValueError(f"cov is too large for the sigma points: (n + lambda) P = {c:.3g} P overflows float64")  # row j: column j of the factor of (n + lambda) P
+        raise ValueError(f"cov is too large for the sigma points: (n + lambda) P = {c:.3g} P overflows float64")
     mu = mean[..., None, :]
-    return np.concatenate([mu, mu + dirs, mu - dirs], axis=-2), wm, wc
+    plus = mu + dirs
+    _check_resolved(plus - mu, dirs, mean)
+    return np.concatenate([mu, plus, mu - dirs], axis=-2), wm, wc
+
+
+#: The sigma points must carry their spread to this relative accuracy: at |x| = 1e200 a unit spread is
+#: below float64's resolution (the points equal the mean; the unscented update returned the prior, 91 %
+#: off), and at |x| = 1e12 with a unit spread the posterior variance was 5e-5 off.
+RESOLUTION_RTOL = 1e-6
+
+
+def _check_resolved(stored: np.ndarray, dirs: np.ndarray, mean: np.ndarray) -> None:
+    """ValueError when mean + direction, as stored in float64, lost the direction to the mean's rounding."""
+    size = np.sqrt(np.sum(dirs * dirs, axis=-1))
+    err = np.sqrt(np.sum((stored - dirs) ** 2, axis=-1))
+    bad = err > RESOLUTION_RTOL * size
+    if np.any(bad):
+        worst = float(np.max(err[bad] / size[bad]))
+        raise ValueError(
+            f"the sigma points cannot resolve the spread: the mean (max |x| = {float(np.max(np.abs(mean))):.3g}) "
+            f"is so large that x + sqrt(n + lambda) L e_i loses {worst:.2g} of the spread (relative) to rounding; "
+            "express the state about a nearby reference point (subtract it from the mean), or use "
+            "linearization='first-order' / method='first-order'"
+        )
 
 
 def unscented_transform(fn, mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta: float = 2.0,
