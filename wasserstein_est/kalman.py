@@ -35,7 +35,6 @@ from .linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symm
 from .measurement import LinearMeasurement
 from .dynamics import LinearDynamics
 from .nonlinear import LINEARIZATIONS, NonlinearMeasurement, component_models, innovation_residual
-from .prediction import predict
 from .wasserstein import power_of_two_scale
 
 CovarianceForm = Literal["joseph", "standard"]
@@ -877,8 +876,14 @@ def run_diffuse_head(belief: Gaussian, dyn_at, meas_at, rows, us, update_first: 
 
 
 def _diffuse_predicted(b, dyn, u):
-    """:func:`~wasserstein_est.kalman.diffuse_predict` after the checks of :func:`predict` (its errors)."""
-    predict(Gaussian._trusted(b.mean, b.Ps), dyn, u=u)
-    return diffuse_predict(b, dyn, u)
+    """:func:`diffuse_predict` with the checks and errors of the exact prediction (state dimension, ``u``, overflow)."""
+    dyn.check_state_dim(b.mean.shape[0])
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = diffuse_predict(b, dyn, u)  # dyn.offset(u) validates u
+        finite = np.isfinite(out.mean.sum() + out.Ps.sum() + out.kappa * np.vdot(out.A, out.A))
+    if not finite:
+        raise FloatingPointError("the predicted belief overflows float64 (its mean or covariance is not finite): "
+                                 "the dynamics grow the belief beyond ~1e308")
+    return out
 
 
