@@ -245,7 +245,7 @@ def test_run_filter_input_validation():
         (lambda: run_filter(g, dyn, meas, np.zeros((0, 2))), "ys must have at least one row"),
         (lambda: run_filter(g, dyn, meas, [[0.0, np.nan]]), r"ys\[0\] is partly NaN"),
         (lambda: run_filter(g, dyn, meas, [["a", "b"]]), "ys must be a .* array or a sequence of rows"),
-        (lambda: run_filter(g, dyn, meas, Y, update="kalmann"), "update must be one of gsf, kalman, kl_robust, ngsf, w2map, wdr or a callable; "
+        (lambda: run_filter(g, dyn, meas, Y, update="kalmann"), "update must be one of enkf, etpf, gsf, hybrid_etpf, kalman, kl_robust, ngsf, pf, w2map, wdr or a callable; "
                                                                  "got 'kalmann'"),
         (lambda: run_filter(g, dyn, meas, Y, update=3), "update must be one of .* or a callable; got int"),
         (lambda: run_filter(g, [dyn] * 4, meas, Y), r"dynamics as a sequence must hold one model per step of ys \(5\); "
@@ -254,10 +254,10 @@ def test_run_filter_input_validation():
         (lambda: run_filter(g, dyn, lambda k: C, Y), r"meas\(0\) must be a LinearMeasurement or NonlinearMeasurement"),
         (lambda: run_filter(g, [dyn] * 4 + [meas], meas, Y), r"dynamics\[4\] must be a LinearDynamics"),
         (lambda: run_filter(g, dyn, meas, Y, controls=np.zeros((4, 1))), r"controls must have one row per step of ys"),
-        (lambda: run_filter(np.zeros(4), dyn, meas, Y), "belief must be a Gaussian or a GaussianMixture; got ndarray"),
+        (lambda: run_filter(np.zeros(4), dyn, meas, Y), "belief must be a Gaussian, a GaussianMixture or an Ensemble; got ndarray"),
         (lambda: run_filter(g, dyn, meas, Y, update_first=1), "update_first must be True or False"),
         (lambda: run_filter(g, dyn, meas, Y, update=lambda p, m, y: 3.0),
-         "update must return a Gaussian, a GaussianMixture or an object whose .posterior is one; got float"),
+         "update must return a Gaussian, a GaussianMixture, an Ensemble or an object whose .posterior is one; got float"),
         (lambda: run_filter(g, dyn, meas, Y, update="gsf"), "prior_mixture must be a GaussianMixture; got Gaussian"),
         (lambda: run_filter(Gaussian([0.0], [[1.0]]), dyn, meas, Y), "belief has state dimension 1"),
     ]

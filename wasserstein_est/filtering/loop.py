@@ -34,18 +34,19 @@ plugs in with one entry there, or is passed to :func:`run_filter` directly.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from .._validation import check_rng, freeze
+from .._validation import as_real_array, check_rng, freeze
 from ..types.ensemble import Ensemble
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
 from ..updates.gsf import gsf_step
 from ..updates.kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
-                     kalman_step)
+                     diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
 from .prediction import predict
@@ -177,7 +178,7 @@ def _schedule(model, name: str, T: int, kinds: tuple) -> Callable:
 def _rows(values, name: str) -> list:
     """Rows of ``ys`` (or controls): None for a missing one (None or all NaN), else a float array."""
     if isinstance(values, np.ndarray) and values.dtype != object:
-        arr = np.asarray(values, dtype=float)
+        arr = as_real_array(values, name)
         if arr.ndim == 1:
             arr = arr[:, None]  # (T,): one scalar per step
         if arr.ndim != 2:
@@ -192,8 +193,13 @@ def _rows(values, name: str) -> list:
         return [None if m else r for m, r in zip(missing.tolist(), arr)]
     else:
         try:
-            rows = [None if r is None else np.atleast_1d(np.asarray(r, dtype=float)) for r in values]
-        except (TypeError, ValueError) as exc:
+            seq = list(values)
+        except TypeError:
+            raise ValueError(f"{name} must be a (T, m) array or a sequence of rows (None for a missing one); "
+                             f"got {type(values).__name__}") from None
+        try:
+            rows = [None if r is None else np.atleast_1d(as_real_array(r, f"{name}[{k}]")) for k, r in enumerate(seq)]
+        except ValueError as exc:
             raise ValueError(f"{name} must be a (T, m) array or a sequence of rows (None for a missing one); "
                              f"{exc}") from None
     if not rows:
@@ -285,10 +291,25 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
 
     Notes
     -----
-    A Gaussian belief with constant :class:`LinearDynamics`, a constant
-    :class:`LinearMeasurement` and ``update="kalman"`` runs a fast loop on
+    A Gaussian belief with :class:`LinearDynamics`, :class:`LinearMeasurement`
+    (constant, or a schedule of them) and ``update="kalman"`` runs a fast loop on
     arrays validated once (equal to the general loop to round-off; any step
     outside its benign range runs the general, guarded functions).
+
+    Vague priors.  With the Kalman update, a Gaussian prior that is vague
+    against the sensor (a whitened sensor row sees a variance 1e4 times its
+    noise, or the prior's variances span 1e8:
+    :func:`~wasserstein_est.updates.kalman.diffuse_start`), e.g. ``P0 = 1e16 * P``,
+    starts in the exact two-part form :math:`\kappa A A^T + P_*`
+    (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`, Koopman and Durbin's
+    univariate diffuse treatment with no :math:`1/\kappa` term dropped), so the
+    filter equals the exact one at the finite prior (to ~1e-15 at
+    :math:`10^{16}`..:math:`10^{100}`; the plain recursion was off by 2 at 1e16).
+    Limit: a diffuse direction whose variance is below 1e-24 of the largest
+    within a non-diagonal prior is taken for round-off.
+
+    The update's ``log_likelihood`` must be a finite float or None: a NaN or
+    inf from a user update is refused (ValueError naming the step).
 
     Examples
     --------
@@ -327,17 +348,33 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     opts = _predict_options(predict_method, predict_options)
     if upd in ENSEMBLE_UPDATES and "rng" in update_kwargs:
         update_kwargs["rng"] = check_rng(update_kwargs["rng"])  # one stream for the whole run
-    if (upd is kalman_step and type(belief) is Gaussian and type(dynamics) is LinearDynamics
-            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
-            and belief.dim == dynamics.dim_state == meas.dim_state
+    head = None
+    if upd is kalman_step and type(belief) is Gaussian and predict_method in (None, "exact") and not opts \
+            and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"} \
+            and diffuse_start(belief, meas_at(0)):
+        _check_kalman_options(**update_kwargs)
+        head = run_diffuse_head(belief, dyn_at, meas_at, rows, us, update_first)
+        belief = head.belief
+        if head.start == T:
+            return _filter_run(*head.lists, rows)
+    start = 0 if head is None else head.start
+    linear = None
+    if (upd is kalman_step and type(belief) is Gaussian and controls is None and predict_method in (None, "exact")
             and not opts and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
-        return _run_linear_kalman(belief, dynamics, meas, rows, update_first, **update_kwargs)
+        linear = _linear_schedule(belief.dim, dynamics, meas, dyn_at, meas_at, start, T, update_first)
+    if linear is not None:
+        run = _run_linear_kalman(belief, *linear, rows[start:], update_first, **update_kwargs)
+        if head is None:
+            return run
+        return _filter_run([*head.lists[0], *run.priors], [*head.lists[1], *run.posteriors],
+                           [*head.lists[2], *run.log_likelihoods.tolist()], [*head.lists[3], *run.statuses],
+                           [*head.lists[4], *run.results], rows)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
 
-    priors, posts, lls, statuses, results = [], [], [], [], []
-    for k in range(T):
+    priors, posts, lls, statuses, results = ([], [], [], [], []) if head is None else head.lists
+    for k in range(start, T):
         prior = belief if update_first else step_predict(belief, k)
         m_k = meas_at(k)
         if rows[k] is None:
@@ -349,12 +386,21 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
                 raise ValueError(f"ys[{k}]: {exc}") from None
             out = apply_update(upd, prior, m_k, y, **update_kwargs)
             post, ll, status, res = out.posterior, out.log_likelihood, out.status, out.result
+            if ll is not None and not math.isfinite(ll):
+                raise ValueError(f"the update returned a log-likelihood of {ll} at step {k}; an update's "
+                                 "log_likelihood must be a finite float (log p(y_k | y_<k)) or None")
         priors.append(prior)
         posts.append(post)
         lls.append(ll)
         statuses.append(status)
         results.append(res)
         belief = step_predict(post, k) if update_first and k < T - 1 else post
+    return _filter_run(priors, posts, lls, statuses, results, rows)
+
+
+def _filter_run(priors, posts, lls, statuses, results, rows) -> FilterRun:
+    """The :class:`FilterRun` of per-step lists."""
+    T = len(rows)
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))
@@ -363,8 +409,15 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     else:
         ll_arr = freeze(np.array(lls, dtype=float))
         total = float(np.sum(ll_arr))
-    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, total, tuple(statuses),
+    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, total, tuple(statuses[:T]),
                      tuple(results))
+
+
+def _check_kalman_options(covariance_form: str = "joseph", linearization: str = "unscented",
+                          unscented_params: dict | None = None) -> None:
+    if covariance_form not in ("joseph", "standard"):
+        raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
+    check_linearization(None, linearization)
 
 
 #: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of
@@ -372,10 +425,37 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
 _REUSE_LIMIT = 256
 
 
-def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+def _linear_schedule(n: int, dynamics, meas, dyn_at, meas_at, start: int, T: int, update_first: bool):
+    """``(dynamics per step, sensors per step)`` from step ``start`` when every model is linear with state
+    dimension ``n``, else None.
+
+    Constant models give one-model lists repeated; sequences and callables are evaluated once here
+    (validated by the schedules: the same errors as the general loop), and a callable's models are then
+    handed to the general loop as they are if one is not linear.  With ``update_first`` the last step's
+    dynamics are not used (nor asked for).
+    """
+    steps = range(start, T)
+    if type(dynamics) is LinearDynamics:
+        dyns = [dynamics] * len(steps)
+    else:
+        dyns = [dyn_at(k) if not (update_first and k == T - 1) else None for k in steps]
+    sensors = [meas] * len(steps) if type(meas) is LinearMeasurement else [meas_at(k) for k in steps]
+    if not all(d is None or (type(d) is LinearDynamics and d.dim_state == n) for d in dyns):
+        return None
+    if not all(type(m) is LinearMeasurement and m.dim_state == n for m in sensors):
+        return None
+    return dyns, sensors
+
+
+#: Distinct models (a time-varying schedule's) whose predictions and covariance parts the linear Kalman
+#: loop keeps for reuse; steps with further models are computed without reuse.
+_MODEL_LIMIT = 64
+
+
+def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                        update_first: bool, *, covariance_form: str = "joseph", linearization: str = "unscented",
                        unscented_params: dict | None = None) -> FilterRun:
-    """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Kalman update.
+    """:func:`run_filter` for a Gaussian, linear dynamics and sensors (per step) and the Kalman update.
 
     The same recursion as the general loop, on arrays validated once: the
     prediction :math:`F x`, :math:`F P F^T + Q` inline and the update by the
@@ -392,64 +472,80 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
     prediction and each distinct prior covariance's covariance part (gain,
     innovation and posterior covariances) are kept, by their bytes, up to
     :data:`_REUSE_LIMIT` of each, and a repeat reuses them: only the mean is
-    updated, and the numbers are those of recomputing, bit for bit.
+    updated, and the numbers are those of recomputing, bit for bit.  A
+    time-varying schedule keeps them per model object (up to
+    :data:`_MODEL_LIMIT` models): a schedule that returns the same few
+    models reuses them too.
     """
     if any(r is not None for r in rows):  # the general loop checks these at its first update
-        check_linearization(meas, linearization)
+        check_linearization(sensors[0], linearization)
         if covariance_form not in ("joseph", "standard"):
             raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
-    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
-    FT = F.T
     T = len(rows)
     priors, posts, lls, results = [None] * T, [None] * T, [0.0] * T, [None] * T
-    predicted, parts = {}, {}  # covariance bytes -> predicted covariance / covariance part (None: declined)
+    caches: dict = {}  # id(model) -> (model, {covariance bytes -> prediction / covariance part (None: declined)})
     user_errstate = np.geterr()
 
-    def step_predict(b: Gaussian) -> Gaussian:
+    def cache_of(model) -> dict | None:
+        entry = caches.get(id(model))
+        if entry is not None and entry[0] is model:  # the model is held here, so its id is not reused
+            return entry[1]
+        if len(caches) >= _MODEL_LIMIT:
+            return None
+        caches[id(model)] = (model, {})
+        return caches[id(model)][1]
+
+    def step_predict(b: Gaussian, dyn: LinearDynamics) -> Gaussian:
         # not checked finite here: a non-finite prediction makes the kernel decline, and the step then
         # calls checked (the general prediction raises its own error); an unmeasured step checks too
+        predicted = cache_of(dyn)
         key = b.cov.tobytes()
-        P = predicted.get(key)
+        P = None if predicted is None else predicted.get(key)
+        F = dyn.F
         if P is None:
-            P = F @ b.cov @ FT
+            P = F @ b.cov @ F.T
             P += P.T
             P *= 0.5
-            P += Q
-            if len(predicted) < _REUSE_LIMIT:
+            P += dyn.Q
+            if predicted is not None and len(predicted) < _REUSE_LIMIT:
                 predicted[key] = P
-        return Gaussian._wrap(b.mean @ FT, P)
+        return Gaussian._wrap(b.mean @ F.T, P)
 
-    def checked(prior: Gaussian, before: Gaussian) -> None:
+    def checked(prior: Gaussian, before: Gaussian, dyn: LinearDynamics) -> None:
         if not np.isfinite(prior.mean.sum() + prior.cov.sum()):
             with np.errstate(**user_errstate):
-                predict(before, dynamics)  # raises as the general loop does
+                predict(before, dyn)  # raises as the general loop does
 
     src = None  # the belief the current prior was predicted from (None: the validated initial belief)
+    src_dyn = None
     with np.errstate(all="ignore"):  # the kernel declines on non-finite
         for k in range(T):
+            meas = sensors[k]
+            C, R = meas.C, meas.R
             if not update_first:
-                src, belief = belief, step_predict(belief)
+                src, src_dyn, belief = belief, dyns[k], step_predict(belief, dyns[k])
             prior = belief
             if rows[k] is None:
                 if src is not None:
-                    checked(prior, src)
+                    checked(prior, src, src_dyn)
                 post = prior
             else:
                 try:
                     y = _fast_y(rows[k], meas)
                 except ValueError as exc:
                     raise ValueError(f"ys[{k}]: {exc}") from None
+                parts = cache_of(meas)
                 key = prior.cov.tobytes()
-                if key in parts:
+                if parts is not None and key in parts:
                     part = parts[key]
                 else:
                     part = _fast_covariance_part(prior.cov, C, R, covariance_form)
-                    if len(parts) < _REUSE_LIMIT:
+                    if parts is not None and len(parts) < _REUSE_LIMIT:
                         parts[key] = part
                 moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)
                 if moved is None:  # outside the kernel's range: the guarded general update
                     if src is not None:
-                        checked(prior, src)
+                        checked(prior, src, src_dyn)
                     with np.errstate(**user_errstate):
                         res = kalman_step(prior, meas, y, covariance_form=covariance_form,
                                           linearization=linearization, unscented_params=unscented_params)
@@ -463,7 +559,7 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
             posts[k] = post
             belief = post
             if update_first and k < T - 1:
-                src, belief = post, step_predict(post)
+                src, src_dyn, belief = post, dyns[k], step_predict(post, dyns[k])
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))

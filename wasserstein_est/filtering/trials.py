@@ -34,12 +34,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from .._validation import check_array, check_covariance, check_weights, freeze
 from ..types.gaussian import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
 from ..models.dynamics import LinearDynamics
 from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from ..updates.kalman import _FAST_RANGE, joseph_covariance, kalman_step
+from ..updates.kalman import _FAST_RANGE, DIFFUSE_RATIO, joseph_covariance, kalman_step, run_diffuse_head
 from ..linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
 from ..models.measurement import LinearMeasurement
 from .prediction import predict
@@ -229,15 +230,17 @@ def _mixture_moments(w, means, covs):
     return mean, cov
 
 
-def _check_models(belief, dynamics=None, meas=None) -> None:
+def _check_models(belief, dynamics=None, meas=None, *, name: str = "belief", check_dynamics: bool = False,
+                  check_meas: bool = False) -> None:
+    """The batched path's argument checks; ``name`` is the belief argument's name (``prior`` for updates)."""
     if not isinstance(belief, (GaussianTrials, MixtureTrials)):
-        raise ValueError(f"belief must be a GaussianTrials or MixtureTrials; got {type(belief).__name__}")
-    if dynamics is not None:
+        raise ValueError(f"{name} must be a GaussianTrials or MixtureTrials; got {type(belief).__name__}")
+    if dynamics is not None or check_dynamics:
         if not isinstance(dynamics, LinearDynamics):
             raise ValueError(f"dynamics must be a LinearDynamics (the batched path is linear); "
                              f"got {type(dynamics).__name__}")
         dynamics.check_state_dim(belief.dim)
-    if meas is not None:
+    if meas is not None or check_meas:
         if not isinstance(meas, LinearMeasurement):
             raise ValueError(f"meas must be a LinearMeasurement (the batched path is linear); "
                              f"got {type(meas).__name__}")
@@ -467,7 +470,7 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
         or non-finite row of ``Y``, or any error of ``kalman_update`` for a
         trial (prefixed ``trial b:``).
     """
-    _check_models(prior, meas=meas)
+    _check_models(prior, meas=meas, name="prior", check_meas=True)
     if not isinstance(prior, GaussianTrials):
         raise ValueError(f"prior must be a GaussianTrials; got {type(prior).__name__}")
     Yv, measured = _measurement_rows(Y, prior.n_trials, meas.dim_meas)
@@ -517,7 +520,7 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
         or non-finite row of ``Y``, or any error of ``gsf_update`` for a
         trial (prefixed ``trial b:``).
     """
-    _check_models(prior, meas=meas)
+    _check_models(prior, meas=meas, name="prior", check_meas=True)
     if not isinstance(prior, MixtureTrials):
         raise ValueError(f"prior must be a MixtureTrials; got {type(prior).__name__}")
     Yv, measured = _measurement_rows(Y, prior.n_trials, meas.dim_meas)
@@ -568,7 +571,7 @@ def predict_trials(belief, dynamics: LinearDynamics):
     FloatingPointError
         If a predicted belief overflows float64 (as ``predict``).
     """
-    _check_models(belief, dynamics=dynamics)
+    _check_models(belief, dynamics=dynamics, check_dynamics=True)
     if isinstance(belief, GaussianTrials):
         m, P = _predict_arrays(belief.means, belief.covs, dynamics)
         return GaussianTrials._trusted(m, P)
@@ -635,7 +638,7 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         non-finite row (named ``ys[b, k]``), or an error of an update
         (prefixed ``trial b:``).
     """
-    _check_models(belief, dynamics=dynamics, meas=meas)
+    _check_models(belief, dynamics=dynamics, meas=meas, check_dynamics=True, check_meas=True)
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
     B, m = belief.n_trials, meas.dim_meas
@@ -653,6 +656,10 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
             msg = str(exc).replace("Y[", "ys[").replace("]", f", {k}]", 1)
             raise ValueError(msg) from None
     mix = isinstance(belief, MixtureTrials)
+    if not mix:
+        diffuse = _diffuse_trials(belief, meas)
+        if diffuse.any():
+            return _run_diffuse_trials(belief, dynamics, meas, Yall, diffuse, update_first)
     n = belief.dim
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
@@ -681,3 +688,53 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
             x, P = _predict_arrays(x, P, dynamics)
     extra = (freeze(W), freeze(CM), freeze(CC)) if mix else (None, None, None)
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
+
+
+def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarray:
+    """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.updates.kalman.diffuse_start`, batched)."""
+    try:
+        L = np.linalg.cholesky(meas.R)
+    except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion (as diffuse_start)
+        return np.zeros(belief.n_trials, dtype=bool)
+    Cw = solve_triangular(L, meas.C, lower=True)
+    seen = np.einsum("ij,bjk,ik->bi", Cw, belief.covs, Cw).max(axis=1)
+    d = np.diagonal(belief.covs, axis1=-2, axis2=-1)
+    top = d.max(axis=1)
+    low = np.where(d > 0, d, np.inf).min(axis=1)
+    return (seen >= DIFFUSE_RATIO) | (np.isfinite(low) & (top >= DIFFUSE_RATIO**2 * low))
+
+
+def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, diffuse: np.ndarray,
+                        update_first: bool) -> TrialsRun:
+    """:func:`run_filter_trials` where some trials start from a vague prior.
+
+    Each of those runs its first steps in the exact two-part form
+    (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`, as
+    :func:`~wasserstein_est.filtering.loop.run_filter` does) and the rest in the
+    batched loop as a trial of its own; the other trials run batched
+    together.  The results are put back in trial order.
+    """
+    B, T = Yall.shape[:2]
+    n = belief.dim
+    means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
+    lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
+    measured[:] = ~np.isnan(Yall).all(axis=2)
+    rest = np.flatnonzero(~diffuse)
+    if rest.size:
+        sub = run_filter_trials(GaussianTrials._trusted(belief.means[rest], belief.covs[rest]), dynamics, meas,
+                                Yall[rest], update_first=update_first)
+        means[rest], covs[rest], lls[rest] = sub.means, sub.covs, sub.log_likelihoods
+    for b in np.flatnonzero(diffuse):
+        rows = [None if not measured[b, k] else Yall[b, k] for k in range(T)]
+        head = _retry(int(b), lambda b=b, rows=rows: run_diffuse_head(
+            belief.trial(b), lambda k: dynamics, lambda k: meas, rows, [None] * T, update_first))
+        k0 = head.start
+        posts = head.lists[1]
+        means[b, :k0] = [p.mean for p in posts]
+        covs[b, :k0] = [p.cov for p in posts]
+        lls[b, :k0] = head.lists[2]
+        if k0 < T:
+            tail = run_filter_trials(GaussianTrials._trusted(head.belief.mean[None], head.belief.cov[None]),
+                                     dynamics, meas, Yall[b:b + 1, k0:], update_first=update_first)
+            means[b, k0:], covs[b, k0:], lls[b, k0:] = tail.means[0], tail.covs[0], tail.log_likelihoods[0]
+    return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured))

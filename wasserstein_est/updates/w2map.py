@@ -637,6 +637,10 @@ def _fit(prior, meas, *, map_class, n_samples, ridge, degree, holdout, noise, ge
         N = _check_options(map_class, n_samples, holdout, ridge, solver, degree, M, m)
         X, Y, _ = draw_joint(prior, meas, N, noise, gen)
     else:
+        if not isinstance(samples, (tuple, list)) or len(samples) != 2:
+            raise ValueError(f"samples must be a pair (X, Y) of arrays (N, {n}) and (N, {m}); got "
+                             f"{type(samples).__name__}" + (f" of length {len(samples)}" if hasattr(samples, '__len__')
+                                                            else ""))
         X = check_array(samples[0], "samples[0]", shape=(None, n))
         Y = check_array(samples[1], "samples[1]", shape=(X.shape[0], m))
         N = _check_options(map_class, X.shape[0], holdout, ridge, solver, degree, M, m)
