@@ -142,3 +142,34 @@ def test_a_read_only_folder_is_a_one_line_error_and_its_campaign_is_kept(tmp_pat
         assert duffing(disk / "new") == 2
         assert one_error_line(capsys) == f"cannot create results folder {disk / 'new'}: read-only file system"
         assert (disk / "out" / "trials.jsonl").read_bytes() == before
+
+
+def test_the_parser_states_the_experiments_defaults_without_importing_them():
+    """``--help`` builds the parser from defaults written in cli.py: they must be the configurations' own."""
+    from wasserstein_est import cli
+    from wasserstein_est.experiments.duffing.filters import FILTER_NAMES
+    from wasserstein_est.experiments.robust.experiment import RobustConfig
+
+    d, r = DuffingConfig(), RobustConfig()
+    assert {k: getattr(d, k) for k in cli.DUFFING_DEFAULTS} == cli.DUFFING_DEFAULTS
+    assert {k: getattr(r, k) for k in cli.ROBUST_DEFAULTS} == cli.ROBUST_DEFAULTS
+    assert cli.DUFFING_FILTERS == FILTER_NAMES
+    # the parser's defaults make the default configurations
+    duf = cli.build_parser().parse_args(["duffing"])
+    assert all(getattr(duf, k) == v for k, v in cli.DUFFING_DEFAULTS.items() if k != "filters") and duf.filters is None
+    rob = cli.build_parser().parse_args(["robust"])
+    assert all(getattr(rob, k) == v for k, v in cli.ROBUST_DEFAULTS.items())
+    # and building it imports no experiment, scikit-learn, SciPy or NumPy (a fresh interpreter)
+    code = ("import sys; from wasserstein_est.cli import build_parser; build_parser(); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'scipy', 'sklearn', 'casadi'}), "
+            "[m for m in sys.modules if m.startswith('wasserstein_est.experiments')])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[] []"
+
+
+def test_em_backend_reaches_the_config(tmp_path, capsys):
+    assert duffing(tmp_path / "s", "--em-backend", "sklearn") == 0
+    assert json.loads((tmp_path / "s" / "config.json").read_text())["config"]["em_backend"] == "sklearn"
+    with pytest.raises(SystemExit):
+        duffing(tmp_path / "t", "--em-backend", "torch")
+    assert "invalid choice: 'torch'" in capsys.readouterr().err

@@ -125,6 +125,24 @@ def _parse_filters(text: str) -> tuple[str, ...]:
 DEFAULT_TRIALS = 8
 README_TRIALS = 100
 
+# The experiments' defaults, stated here so that building the parser (``--help``) imports no
+# experiment (scipy.stats, scikit-learn, CasADi); tests/test_campaign_cli.py checks them against
+# DuffingConfig(), RobustConfig() and FILTER_NAMES.
+#: Defaults of :class:`~wasserstein_est.experiments.duffing.experiment.DuffingConfig` the CLI exposes.
+DUFFING_DEFAULTS = {
+    "steps": 20, "dt": 0.5, "x0": (0.0, 0.0), "particles": 2000, "components": 10, "measure": "full",
+    "linearization": "unscented", "em_init": "kmeans", "em_backend": "numpy", "noise_var": 0.1,
+    "noise": "gaussian", "rho": 0.1, "pf_particles": 2000, "reference_particles": 0, "seed": 0,
+    "filters": ("gsf", "ngsf", "ngsf_tr", "pf", "ukf"),
+}
+#: :data:`~wasserstein_est.experiments.duffing.filters.FILTER_NAMES`.
+DUFFING_FILTERS = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf", "gsf_mix", "w2map", "enkf", "w2map_joint")
+#: Defaults of :class:`~wasserstein_est.experiments.robust.experiment.RobustConfig` the CLI exposes.
+ROBUST_DEFAULTS = {
+    "T": 1000, "seed": 2018, "rhos": (0.15,), "fw_tol": 1e-10,
+    "cs": (0.0001, 0.00011, 0.00012, 0.00013, 0.00014, 0.00015, 0.00016, 0.00017, 0.00018, 0.00019, 0.0002),
+}
+
 
 def _available_cores() -> int:
     import os
@@ -200,6 +218,7 @@ def _cmd_duffing(args) -> int:
             measure=args.measure, noise_var=args.noise_var, filters=args.filters, rho=args.rho, noise=args.noise,
             reference_particles=args.reference_particles,
             pf_particles=args.pf_particles, seed=args.seed, linearization=args.linearization, em_init=args.em_init,
+            em_backend=args.em_backend,
         )
     except ValueError as exc:
         return fail(exc)
@@ -303,10 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--quiet", action="store_true", help="no progress bar")
     cmp_.set_defaults(func=_cmd_compare)
 
-    from .experiments.duffing.experiment import DuffingConfig
-    from .experiments.duffing.filters import FILTER_NAMES
-
-    d = DuffingConfig()
+    d = argparse.Namespace(**DUFFING_DEFAULTS)
     duf = sub.add_parser(
         "duffing",
         help="the paper's Duffing experiment: GSF, nGSF, nGSF with trust region, particle filter, UKF",
@@ -332,10 +348,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="EM start of the mixture filters' Monte Carlo prediction: kmeans (default, scikit-learn's) "
                      "or belief (the moments of each belief component's propagated samples; faster, and it changes "
                      "nGSF's results, see the README)")
+    duf.add_argument("--em-backend", choices=["numpy", "sklearn"], default=d.em_backend,
+                     help="EM implementation of the mixture fits: numpy (default; scikit-learn's algorithm and start, "
+                     "batched over the components) or sklearn (scikit-learn's GaussianMixture, the reference; equal "
+                     "to round-off, slower)")
     duf.add_argument("--noise-var", type=float, default=d.noise_var,
                      help=f"measurement noise variance (default {d.noise_var})")
     duf.add_argument("--filters", type=_parse_filters, default=None,
-                     help=f"comma-separated subset of {','.join(FILTER_NAMES)} (default: gsf,ngsf,ngsf_tr,pf,ukf, "
+                     help=f"comma-separated subset of {','.join(DUFFING_FILTERS)} (default: {','.join(d.filters)}, "
                      "and gsf_mix with --noise mixture)")
     duf.add_argument("--noise", choices=["gaussian", "mixture"], default=d.noise,
                      help="gaussian: v ~ N(0, noise_var I) (default); mixture: 90%% N(0, noise_var I) + "
@@ -355,9 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_campaign_options(duf, seed=d.seed)
     duf.set_defaults(func=_cmd_duffing)
 
-    from .experiments.robust.experiment import RobustConfig
-
-    rc = RobustConfig()
+    rc = argparse.Namespace(**ROBUST_DEFAULTS)
     rob = sub.add_parser(
         "robust",
         help="the Wasserstein robust Kalman filter experiment (NeurIPS 2018, Fig. 4): KF, KL and Wasserstein filters",

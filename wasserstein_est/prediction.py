@@ -20,7 +20,8 @@ For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
     draw :math:`N` samples of the belief, propagate each through :math:`f`,
     add process noise when :math:`Q \ne 0`, and fit an :math:`M`-component
     full-covariance Gaussian mixture to the cloud by expectation-maximization
-    (scikit-learn's ``GaussianMixture``).  The result is a mixture whatever
+    (:func:`fit_mixture`: scikit-learn's ``GaussianMixture`` algorithm, batched
+    in NumPy, or scikit-learn itself).  The result is a mixture whatever
     the belief; :func:`predict_monte_carlo` also returns the particles.
     This is the prediction the Duffing experiment uses.
 
@@ -48,11 +49,12 @@ PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
 
 @dataclass(frozen=True)
 class MixtureFit:
-    """A Gaussian mixture fitted by scikit-learn's EM, with its convergence record."""
+    """A Gaussian mixture fitted by EM (:func:`fit_mixture`), with its convergence record."""
 
     mixture: GaussianMixture  #: the fitted mixture
     converged: bool  #: EM met ``tol`` within ``max_iter`` (scikit-learn's ``converged_``)
     n_iter: int  #: EM iterations of the best initialization
+    lower_bound: float  #: mean log-likelihood per point before the last M-step (scikit-learn's ``lower_bound_``)
 
 
 @dataclass(frozen=True)
@@ -66,26 +68,56 @@ class MonteCarloPrediction:
     init: str = "kmeans"  #: EM's initialization: ``init_params`` as used (``"belief"`` or scikit-learn's)
 
 
+#: Implementations of :func:`fit_mixture`'s EM: the batched NumPy one and scikit-learn's (the reference).
+EM_BACKENDS = ("numpy", "sklearn")
+#: scikit-learn's ``init_params`` (the starts :func:`fit_mixture` draws from ``seed``).
+EM_INITS = ("kmeans", "k-means++", "random", "random_from_data")
+
+
 def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6, max_iter: int = 100,
                 tol: float = 1e-3, n_init: int = 1, init_params: str = "kmeans",
-                init_mixture: GaussianMixture | None = None) -> MixtureFit:
-    """Fit a full-covariance Gaussian mixture to points (N, n) with scikit-learn's EM.
+                init_mixture: GaussianMixture | None = None, em_backend: str = "numpy") -> MixtureFit:
+    r"""Fit a full-covariance Gaussian mixture to points (N, n) by EM, as scikit-learn's ``GaussianMixture``.
+
+    Each iteration is an E-step and an M-step,
+
+    .. math:: r_{ik} = \frac{\lambda_k \mathcal N(\xi_i; x_k, P_k)}{\sum_j \lambda_j \mathcal N(\xi_i; x_j, P_j)},
+              \quad N_k = \textstyle\sum_i r_{ik}, \quad \lambda_k = N_k / N, \quad
+              x_k = \frac{1}{N_k} \sum_i r_{ik} \xi_i, \quad
+              P_k = \frac{1}{N_k} \sum_i r_{ik} (\xi_i - x_k)(\xi_i - x_k)^T + r I,
+
+    with :math:`r` = ``reg_covar``, until the lower bound (the mean log-likelihood
+    :math:`\frac1N \sum_i \log \sum_k \lambda_k \mathcal N(\xi_i; x_k, P_k)` of the
+    E-step) changes by less than ``tol``, or ``max_iter`` iterations; of ``n_init``
+    starts the one with the largest lower bound is kept.
+
+    ``em_backend="numpy"`` (the default) runs scikit-learn's algorithm batched over
+    the components (:func:`em_fit`: two matrix products per iteration, points x
+    components); ``"sklearn"`` runs ``sklearn.mixture.GaussianMixture`` itself, the
+    reference.  Both take the same start from ``seed`` (scikit-learn's own k-means
+    for ``"kmeans"``), the same stopping rule and ``reg_covar``, and agree to
+    round-off (the tests compare them on the Duffing experiment's own clouds).
 
     Parameters
     ----------
     points : ndarray (N, n)
+        Finite, N >= 2.
     n_components : int
         M, at most N.
     seed : int or None
-        ``random_state`` of the fit (initialization).
+        ``random_state`` of the start (scikit-learn's: an int seeds a
+        ``numpy.random.RandomState``, shared by the ``n_init`` starts).
     reg_covar, max_iter, tol, n_init, init_params
-        scikit-learn's ``GaussianMixture`` options, with its defaults.
+        scikit-learn's ``GaussianMixture`` options, with its defaults
+        (``init_params`` one of :data:`EM_INITS`).
     init_mixture : GaussianMixture, optional
         EM's starting point (scikit-learn's ``weights_init``, ``means_init``
         and ``precisions_init``; ``init_params`` is then not used, and
         ``n_init`` > 1 repeats the same start).  It must have
         ``n_components`` components of dimension n and positive definite
         covariances.
+    em_backend : {"numpy", "sklearn"}
+        The implementation (see above).
 
     Returns
     -------
@@ -96,29 +128,59 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
     Raises
     ------
     ValueError
-        If ``n_components`` is not a positive integer at most N, or an EM
-        option is invalid (scikit-learn's message).
+        If ``n_components`` is not a positive integer at most N, ``points``
+        is not a finite (N, n) array, or an EM option is invalid
+        (scikit-learn's message with ``em_backend="sklearn"``).
     SolverFailedError
-        With status ``"fit_failed"`` when EM breaks down (e.g. a component's
-        covariance becomes ill-defined).
+        With status ``"fit_failed"`` when EM breaks down (a component's
+        covariance is not positive definite, e.g. a collapsed cloud with
+        ``reg_covar = 0``).
     """
-    from sklearn.exceptions import ConvergenceWarning  # loaded on first use
-    from sklearn.mixture import GaussianMixture as SkGaussianMixture
-
     N = points.shape[0]
     if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or not 1 <= n_components <= N:
         raise ValueError(f"n_components must be an integer between 1 and the number of samples {N}; "
                          f"got {n_components!r}")
+    if em_backend not in EM_BACKENDS:
+        raise ValueError(f"em_backend must be one of {', '.join(EM_BACKENDS)}; got {em_backend!r}")
+    if init_mixture is not None and (not isinstance(init_mixture, GaussianMixture)
+                                     or init_mixture.n_components != n_components
+                                     or init_mixture.dim != points.shape[1]):
+        raise ValueError(f"init_mixture must be a GaussianMixture of n_components = {n_components} components "
+                         f"of dimension {points.shape[1]}; got {init_mixture!r}")
+    if em_backend == "sklearn":
+        return _fit_sklearn(points, int(n_components), seed, reg_covar, max_iter, tol, n_init, init_params,
+                            init_mixture)
+    X = _check_points(points)
+    _check_em_options(reg_covar, max_iter, tol, n_init, init_params)
+    if init_mixture is not None:
+        cholesky_or_raise(init_mixture.covs, "init_mixture.covs")
+        starts = [(init_mixture.weights, init_mixture.means, init_mixture.covs)]  # n_init repeats it exactly
+    else:
+        from sklearn.utils import check_random_state  # loaded on first use
+
+        random_state = check_random_state(seed)
+        starts = (_sklearn_start(X, int(n_components), init_params, reg_covar, random_state)
+                  for _ in range(n_init))
+    best = None
+    for weights, means, covs in starts:
+        fit = em_fit(X, weights, means, covs, reg_covar=reg_covar, max_iter=max_iter, tol=tol)
+        if best is None or fit.lower_bound > best.lower_bound:  # scikit-learn keeps the first of equals
+            best = fit
+    return best
+
+
+def _fit_sklearn(points, n_components, seed, reg_covar, max_iter, tol, n_init, init_params,
+                 init_mixture) -> MixtureFit:
+    """:func:`fit_mixture` by ``sklearn.mixture.GaussianMixture`` (the reference implementation)."""
+    from sklearn.exceptions import ConvergenceWarning  # loaded on first use
+    from sklearn.mixture import GaussianMixture as SkGaussianMixture
+
     start = {}
     if init_mixture is not None:
-        if not isinstance(init_mixture, GaussianMixture) or init_mixture.n_components != n_components \
-                or init_mixture.dim != points.shape[1]:
-            raise ValueError(f"init_mixture must be a GaussianMixture of n_components = {n_components} components "
-                             f"of dimension {points.shape[1]}; got {init_mixture!r}")
         L_inv = np.linalg.inv(cholesky_or_raise(init_mixture.covs, "init_mixture.covs"))
         start = {"weights_init": init_mixture.weights, "means_init": init_mixture.means,
                  "precisions_init": np.swapaxes(L_inv, -1, -2) @ L_inv}  # P^-1 = L^-T L^-1
-    gmm = SkGaussianMixture(int(n_components), covariance_type="full", reg_covar=reg_covar, max_iter=max_iter,
+    gmm = SkGaussianMixture(n_components, covariance_type="full", reg_covar=reg_covar, max_iter=max_iter,
                             tol=tol, n_init=n_init, init_params=init_params, random_state=seed, **start)
     try:
         with warnings.catch_warnings():
@@ -128,7 +190,228 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
         if "ill-defined" not in str(exc) and "singleton" not in str(exc):
             raise  # a bad option: scikit-learn's own message
         raise SolverFailedError(f"mixture fit failed: {exc}", "fit_failed") from None
-    return MixtureFit(GaussianMixture.from_sklearn(gmm), bool(gmm.converged_), int(gmm.n_iter_))
+    return MixtureFit(GaussianMixture.from_sklearn(gmm), bool(gmm.converged_), int(gmm.n_iter_),
+                      float(gmm.lower_bound_))
+
+
+def _check_points(points) -> np.ndarray:
+    X = np.asarray(points, dtype=float)
+    if X.ndim != 2 or X.shape[0] < 2 or X.shape[1] < 1:
+        raise ValueError(f"points must be an (N, n) array with N >= 2; got shape {X.shape}")
+    if not np.isfinite(X).all():
+        raise ValueError(f"points must be finite; got {int(np.sum(~np.isfinite(X)))} non-finite entries "
+                         f"(a propagated sample overflowed?)")
+    return X
+
+
+def _check_em_options(reg_covar, max_iter, tol, n_init, init_params) -> None:
+    """scikit-learn's ranges of the EM options (its ``GaussianMixture`` parameter constraints)."""
+    def is_int(v):
+        return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    def is_real(v):
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+    for name, value, ok, expected in (
+        ("reg_covar", reg_covar, is_real(reg_covar) and reg_covar >= 0, "a number >= 0"),
+        ("tol", tol, is_real(tol) and tol >= 0, "a number >= 0"),
+        ("max_iter", max_iter, is_int(max_iter) and max_iter >= 0, "an integer >= 0"),
+        ("n_init", n_init, is_int(n_init) and n_init >= 1, "an integer >= 1"),
+        ("init_params", init_params, isinstance(init_params, str) and init_params in EM_INITS,
+         f"one of {', '.join(EM_INITS)}"),
+    ):
+        if not ok:
+            raise ValueError(f"{name} must be {expected}; got {value!r}")
+
+
+def _sklearn_start(X: np.ndarray, M: int, init_params: str, reg_covar: float, random_state):
+    """EM's start as scikit-learn draws it: responsibilities from ``random_state``, then an M-step.
+
+    ``"kmeans"`` runs scikit-learn's own ``KMeans(n_clusters=M, n_init=1)`` (k-means++ seeding,
+    Lloyd iterations) on the same ``random_state``, so the start is the reference's.
+
+    Returns
+    -------
+    weights (M,), means (M, n), covs (M, n, n)
+        scikit-learn's ``_initialize``: the weights are :math:`N_k / N` (not renormalized).
+    """
+    N = X.shape[0]
+    resp = np.zeros((N, M))
+    if init_params == "kmeans":
+        from sklearn.cluster import KMeans
+
+        resp[np.arange(N), KMeans(n_clusters=M, n_init=1, random_state=random_state).fit(X).labels_] = 1.0
+    elif init_params == "random":
+        resp = random_state.uniform(size=(N, M))
+        resp /= resp.sum(axis=1)[:, None]
+    elif init_params == "random_from_data":
+        resp[random_state.choice(N, size=M, replace=False), np.arange(M)] = 1.0
+    else:  # "k-means++"
+        from sklearn.cluster import kmeans_plusplus
+
+        resp[kmeans_plusplus(X, M, random_state=random_state)[1], np.arange(M)] = 1.0
+    center = X.mean(axis=0)
+    Xc = X - center
+    nk, means, covs = _moment_m_step(resp.T, Xc, _m_step_design(Xc), reg_covar)
+    return nk / N, means + center, covs
+
+
+def em_fit(points: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray, *,
+           reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-3) -> MixtureFit:
+    r"""EM for a full-covariance Gaussian mixture from a given start, batched over the components.
+
+    scikit-learn's ``GaussianMixture`` iteration (see :func:`fit_mixture`) with
+    the same stopping rule: at iteration :math:`t = 1, 2, \dots` the E-step's
+    lower bound :math:`\ell_t` (the mean log-likelihood under the current
+    parameters) is computed, then the M-step; stop when
+    :math:`|\ell_t - \ell_{t-1}| <` ``tol`` (:math:`\ell_0 = -\infty`) or after
+    ``max_iter`` iterations.  Per iteration two matrix products over all points
+    and components: the E-step's whitened residuals
+    :math:`[\xi_i^T\ 1]\,[U_k;\ -x_k^T U_k]` for every k at once
+    (:math:`U_k = L_k^{-T}`, :math:`P_k = L_k L_k^T`), and the M-step's
+    moments :math:`r^T [1\ \ \xi\ \ \xi \otimes \xi]` (the points centred at
+    their mean first, so that :math:`P_k = E_k[\xi\xi^T] - x_k x_k^T` loses few
+    digits).  The result is equivariant under translation and scaling of the
+    points (with ``reg_covar`` scaled by the square).
+
+    Parameters
+    ----------
+    points : ndarray (N, n)
+    weights : ndarray (M,)
+    means : ndarray (M, n)
+    covs : ndarray (M, n, n)
+        The start; positive definite.
+    reg_covar, max_iter, tol
+        As in :func:`fit_mixture` (not validated here).
+
+    Returns
+    -------
+    MixtureFit
+        The parameters after the last M-step, as scikit-learn's (``max_iter = 0``:
+        the start, ``lower_bound`` :math:`-\infty`).
+
+    Raises
+    ------
+    SolverFailedError
+        With status ``"fit_failed"`` when an M-step's covariance is not
+        positive definite (scikit-learn's "ill-defined empirical covariance").
+    """
+    N, n = points.shape
+    center = points.mean(axis=0)
+    Xc = points - center
+    design = _e_step_design(Xc)
+    moments = _m_step_design(Xc)
+    w, mu, P = np.asarray(weights, float), np.asarray(means, float) - center, np.asarray(covs, float)
+    U, logdet = _precision_cholesky(P)
+    lower_bound, converged, n_iter = -np.inf, False, 0
+    for n_iter in range(1, max_iter + 1):
+        previous = lower_bound
+        resp, lower_bound = _e_step(design, w, mu, U, logdet)
+        nk, mu, P = _moment_m_step(resp, Xc, moments, reg_covar)
+        w = nk / nk.sum()
+        U, logdet = _precision_cholesky(P)
+        if abs(lower_bound - previous) < tol:
+            converged = True
+            break
+    return MixtureFit(GaussianMixture._trusted(w, mu + center, P), converged, n_iter, float(lower_bound))
+
+
+def _e_step_design(Xc: np.ndarray) -> np.ndarray:
+    """``[Xc 1]^T`` (n + 1, N): the E-step's residuals of every component are one product with it."""
+    return np.vstack([Xc.T, np.ones((1, Xc.shape[0]))])
+
+
+def _m_step_design(Xc: np.ndarray) -> np.ndarray:
+    """``[1  Xc  Xc_a Xc_b (a <= b)]`` (N, 1 + n + n(n+1)/2): the M-step's moments are one product with it."""
+    a, b = np.triu_indices(Xc.shape[1])
+    return np.hstack([np.ones((Xc.shape[0], 1)), Xc, Xc[:, a] * Xc[:, b]])
+
+
+def _e_step(design: np.ndarray, w: np.ndarray, mu: np.ndarray, U: np.ndarray, logdet: np.ndarray):
+    r"""Responsibilities (M, N) and the lower bound :math:`\frac1N\sum_i \log\sum_k \lambda_k\mathcal N(\xi_i; x_k, P_k)`.
+
+    ``logdet`` is :math:`\log\det U_k = -\frac12 \log\det P_k`.  The arrays are
+    components x points, so that every reduction runs over the short leading
+    axis; the log-sum-exp is shifted by each point's maximum, and the
+    responsibilities are the shifted exponentials over their sum (one ``exp``
+    of the M x N array).
+    """
+    M, n = mu.shape
+    A = np.concatenate([np.swapaxes(U, 1, 2), -(mu[:, None, :] @ U).transpose(0, 2, 1)], axis=2)  # [U_k^T, -U_k^T x_k]
+    Y = A.reshape(M * n, n + 1) @ design  # whitened residuals, (M n, N)
+    Y *= Y
+    sq = Y.reshape(M, n, -1).sum(axis=1)
+    log_wp = (np.log(w) + logdet - 0.5 * n * np.log(2 * np.pi))[:, None] - 0.5 * sq
+    top = log_wp.max(axis=0)
+    log_wp -= top
+    e = np.exp(log_wp, out=log_wp)
+    total = e.sum(axis=0)
+    lower_bound = float(np.mean(np.log(total) + top))
+    e /= total
+    return e, lower_bound
+
+
+#: Recompute a component's covariance about its own mean when the moment form
+#: :math:`E_k[\xi\xi^T] - x_k x_k^T` cancels more than this factor (:math:`\max_a x_{ka}^2 / P_{k,aa}`):
+#: its error is ~eps times the factor relative to the variances (a far, tight component: a singleton).
+MOMENT_CANCELLATION = 1e3
+
+
+def _moment_m_step(resp: np.ndarray, Xc: np.ndarray, moments: np.ndarray, reg_covar: float):
+    r"""scikit-learn's M-step from the moments :math:`r^T[1\ \xi\ \xi\otimes\xi]` of centred points.
+
+    Returns :math:`N_k` (plus scikit-learn's 10 eps), the means and the
+    covariances plus ``reg_covar`` I.  A component whose moment form cancels
+    more than :data:`MOMENT_CANCELLATION` gets the centred sum
+    :math:`\frac1{N_k}\sum_i r_{ik}(\xi_i - x_k)(\xi_i - x_k)^T` instead.
+    """
+    n = Xc.shape[1]
+    S = resp @ moments  # (M, 1 + n + n(n+1)/2)
+    nk = S[:, 0] + 10 * np.finfo(float).eps  # scikit-learn's guard against empty components
+    mu = S[:, 1:1 + n] / nk[:, None]
+    a, b = np.triu_indices(n)
+    second = S[:, 1 + n:] / nk[:, None] - mu[:, a] * mu[:, b]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cancels = ~(np.max(mu * mu / second[:, a == b], axis=1) <= MOMENT_CANCELLATION)  # NaN: recompute too
+    for k in np.flatnonzero(cancels):
+        d = Xc - mu[k]
+        second[k] = (resp[k] @ (d[:, a] * d[:, b])) / nk[k]
+    P = np.empty((mu.shape[0], n, n))
+    P[:, a, b] = second
+    P[:, b, a] = second
+    diag = np.arange(n)
+    P[:, diag, diag] += reg_covar
+    return nk, mu, P
+
+
+def _precision_cholesky(P: np.ndarray):
+    r"""scikit-learn's precision factors :math:`U_k = L_k^{-T}` (upper triangular) and :math:`\log\det U_k`.
+
+    The inverse of each Cholesky factor by forward substitution over the
+    rows, batched over the components (exactly triangular, diagonal
+    :math:`1/L_{jj}`, as LAPACK's triangular solve).
+
+    Raises
+    ------
+    SolverFailedError
+        ``"fit_failed"`` if a covariance is not positive definite (or not finite).
+    """
+    try:
+        L = np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        L = None
+    if L is None or not np.isfinite(L).all():
+        raise SolverFailedError("mixture fit failed: some components have ill-defined empirical covariance "
+                                "(for instance caused by singleton or collapsed samples); decrease the number "
+                                "of components, increase reg_covar, or scale the input data", "fit_failed")
+    M, n, _ = L.shape
+    Linv = np.zeros_like(L)
+    for j in range(n):
+        row = -(L[:, j, None, :j] @ Linv[:, :j, :j + 1])[:, 0] if j else np.zeros((M, 1))
+        row[:, j] += 1.0
+        Linv[:, j, :j + 1] = row / L[:, j, j, None]
+    diag = np.einsum("mjj->mj", L)
+    return np.swapaxes(Linv, 1, 2), -np.log(diag).sum(axis=1)
 
 
 def _components(belief) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +454,7 @@ def _like(belief, means: np.ndarray, covs: np.ndarray):
 
 def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, rng=None, u=None,
                         reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-3, n_init: int = 1,
-                        init_params: str = "kmeans") -> MonteCarloPrediction:
+                        init_params: str = "kmeans", em_backend: str = "numpy") -> MonteCarloPrediction:
     r"""The paper's Monte Carlo prediction: sample, propagate, refit a mixture.
 
     .. math:: \xi_k \sim p(x), \quad \xi_k' = f(\xi_k) + w_k, \quad
@@ -205,6 +488,10 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
         mixture of another size) ``"belief"`` runs k-means, recorded in
         ``init``.  The others are scikit-learn's; the draws are the same for
         all of them.
+    em_backend : {"numpy", "sklearn"}
+        The EM implementation of :func:`fit_mixture`: the batched NumPy one
+        (default) or scikit-learn's ``GaussianMixture`` (the reference); they
+        agree to round-off.
 
     Returns
     -------
@@ -237,7 +524,7 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     used = "belief" if start is not None else ("kmeans" if warm else init_params)
     fit = fit_mixture(particles, n_components, seed=int(gen.integers(2**31 - 1)), reg_covar=reg_covar,
                       max_iter=max_iter, tol=tol, n_init=n_init, init_params="kmeans" if warm else init_params,
-                      init_mixture=start)
+                      init_mixture=start, em_backend=em_backend)
     return MonteCarloPrediction(fit.mixture, freeze(particles), fit.converged, fit.n_iter, used)
 
 

@@ -49,6 +49,7 @@ from .dynamics import DEFAULT_RK4_STEP, propagate
 from .filters import FILTER_NAMES, FilterFailure, RegularizedParticleFilter, make_filter
 from .scores import ENERGY_SAMPLES, energy_score, kde_log_score
 from ...errors import SolverFailedError
+from ...prediction import EM_BACKENDS
 from ...programs.mixture_w2 import w2_mixture
 from ...measurement import LinearMeasurement
 from ...nonlinear import NonlinearMeasurement
@@ -85,6 +86,7 @@ class DuffingConfig:
     rk4_step: float = DEFAULT_RK4_STEP  #: RK4 step of the propagation, seconds
     linearization: str = "unscented"  #: per-component linearization of a nonlinear sensor
     em_init: str = "kmeans"  #: EM start of the Monte Carlo prediction: "kmeans" (scikit-learn's) or "belief" (warm)
+    em_backend: str = "numpy"  #: EM of the mixture fits: "numpy" (batched, default) or "sklearn" (the reference)
     noise: str = "gaussian"  #: "gaussian": N(0, noise_var I); "mixture": outliers, see outlier_*
     outlier_prob: float = 0.1  #: mixture noise: weight of the outlier component
     outlier_var: float = 2.0  #: mixture noise: variance of the outlier component
@@ -129,6 +131,8 @@ class DuffingConfig:
             raise ValueError(f"linearization must be one of {', '.join(LINEARIZATIONS)}; got {self.linearization!r}")
         if self.em_init not in EM_INITS:
             raise ValueError(f"em_init must be one of {', '.join(EM_INITS)}; got {self.em_init!r}")
+        if self.em_backend not in EM_BACKENDS:
+            raise ValueError(f"em_backend must be one of {', '.join(EM_BACKENDS)}; got {self.em_backend!r}")
         if self.measure not in MEASUREMENTS:
             raise ValueError(f"measure must be one of {', '.join(MEASUREMENTS)}; got {self.measure!r}")
         if not self.filters:
@@ -284,7 +288,8 @@ def _run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
         score_rng = score_stream(config.seed, trial, name)
         flt = make_filter(name, meas, dt=config.dt, rk4_step=config.rk4_step, n_particles=config.particles,
                           n_components=config.components, rho=config.rho, pf_particles=config.pf_particles,
-                          linearization=config.linearization, em_init=config.em_init, noise=config.noise_mixture(),
+                          linearization=config.linearization, em_init=config.em_init,
+                          em_backend=config.em_backend, noise=config.noise_mixture(),
                           noiseless=config.measurement(R=np.zeros((meas.dim_meas, meas.dim_meas))),
                           belief_components=config.components if reference else 0)
         tr = FilterTrace()
@@ -319,7 +324,8 @@ def _run_trial(config: DuffingConfig, trial: int, progress=None) -> dict:
 def _reference_beliefs(config, prior, meas, ys, rng) -> list:
     """Fitted mixtures of a large reference particle filter, one per step (None after a failure)."""
     ref = RegularizedParticleFilter(meas, config.dt, config.rk4_step, config.reference_particles,
-                                    config.noise_mixture(), belief_components=config.components)
+                                    config.noise_mixture(), belief_components=config.components,
+                                    em_backend=config.em_backend)
     ref.init(prior, rng)
     out = []
     for k in range(config.steps):

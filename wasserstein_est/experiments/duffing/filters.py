@@ -5,7 +5,8 @@ through the Duffing dynamics and updates it with the measurement:
 
 - ``gsf``, ``ngsf``, ``ngsf_tr``: the paper's procedure.  The Monte Carlo
   prediction (:func:`~wasserstein_est.prediction.predict_monte_carlo`: sample
-  the belief, propagate the cloud, fit a Gaussian mixture with scikit-learn),
+  the belief, propagate the cloud, fit a Gaussian mixture by EM: scikit-learn's
+  algorithm batched in NumPy, or with ``em_backend="sklearn"`` scikit-learn itself),
   then the mixture update (GSF, nGSF, or nGSF with the trust region
   ``KL <= rho``).
 - ``pf``: a regularized bootstrap particle filter (systematic resampling and a
@@ -78,16 +79,16 @@ class Estimate:
     kernel_cov: np.ndarray | None = None  #: PF: the kernel covariance h^2 (Sigma + 1e-12 I)
 
 
-def fit_mixture(cloud: np.ndarray, n_components: int, seed: int) -> GaussianMixture:
+def fit_mixture(cloud: np.ndarray, n_components: int, seed: int, em_backend: str = "numpy") -> GaussianMixture:
     """:func:`wasserstein_est.prediction.fit_mixture` (full covariances, ``reg_covar`` 1e-6) for a cloud.
 
     Raises
     ------
     FilterFailure
-        If scikit-learn cannot fit (e.g. ill-defined covariances).
+        If EM breaks down (e.g. ill-defined covariances).
     """
     try:
-        return prediction.fit_mixture(cloud, n_components, seed=seed).mixture
+        return prediction.fit_mixture(cloud, n_components, seed=seed, em_backend=em_backend).mixture
     except SolverFailedError as exc:
         raise FilterFailure(str(exc)) from None
 
@@ -111,9 +112,10 @@ class MixtureCloudFilter:
     """
 
     def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented",
-                 noise=None, noiseless=None, em_init="kmeans"):
+                 noise=None, noiseless=None, em_init="kmeans", em_backend="numpy"):
         self.name, self.meas, self.dynamics = name, meas, duffing_dynamics(dt, rk4_step)
         self.n_particles, self.n_components, self.em_init = n_particles, n_components, em_init
+        self.em_backend = em_backend
         self.belief = None
         self.update_takes_rng = name in W2MAP_CLASSES
         if name in W2MAP_CLASSES:
@@ -136,7 +138,8 @@ class MixtureCloudFilter:
         t0 = time.perf_counter()
         try:
             prior = predict_monte_carlo(self.belief, self.dynamics, n_samples=self.n_particles,
-                                        n_components=self.n_components, rng=rng, init_params=self.em_init).mixture
+                                        n_components=self.n_components, rng=rng, init_params=self.em_init,
+                                        em_backend=self.em_backend).mixture
         except SolverFailedError as exc:
             raise FilterFailure(str(exc)) from None
         try:
@@ -173,10 +176,11 @@ class RegularizedParticleFilter:
     name = "pf"
 
     def __init__(self, meas, dt, rk4_step, n_particles, noise: GaussianMixture | None = None,
-                 belief_components: int = 0):
+                 belief_components: int = 0, em_backend: str = "numpy"):
         self.meas, self.dynamics, self.n = meas, duffing_dynamics(dt, rk4_step), n_particles
         self.particles = None
         self.belief_components = belief_components  #: > 0: also fit a mixture to the resampled cloud
+        self.em_backend = em_backend  #: the EM of that fit
         self._belief_rng = np.random.default_rng(0)  # its own stream: the metric must not change the filter
         # the likelihood: the noise mixture when given (exact), else N(0, R) (R positive definite)
         self.noise = noise if noise is not None else GaussianMixture([1.0], np.zeros((1, meas.dim_meas)), meas.R[None])
@@ -207,7 +211,8 @@ class RegularizedParticleFilter:
         seconds = time.perf_counter() - t0
         belief = None
         if self.belief_components:  # not timed: only for the distribution-level metric
-            belief = fit_mixture(x[idx], self.belief_components, int(self._belief_rng.integers(2**31 - 1)))
+            belief = fit_mixture(x[idx], self.belief_components, int(self._belief_rng.integers(2**31 - 1)),
+                                 self.em_backend)
         return Estimate(mean, cov, {"ess": float(ess)}, seconds, belief=belief, particles=self.particles,
                         centers=x[idx], kernel_cov=h**2 * (cov + 1e-12 * np.eye(nx)))
 
@@ -241,18 +246,20 @@ class UnscentedKalmanFilter:
 
 
 def make_filter(name: str, meas, *, dt, rk4_step, n_particles, n_components, rho, pf_particles,
-                linearization="unscented", em_init="kmeans", noise=None, noiseless=None, belief_components=0):
+                linearization="unscented", em_init="kmeans", em_backend="numpy", noise=None, noiseless=None,
+                belief_components=0):
     """Build the filter called ``name`` (one of :data:`FILTER_NAMES`).
 
     ``noise`` is the measurement noise as a mixture (used by ``pf`` and
     ``gsf_mix``); ``noiseless`` the sensor with zero noise covariance (``gsf_mix``);
-    ``em_init`` the ``init_params`` of the mixture filters' Monte Carlo prediction.
+    ``em_init`` the ``init_params`` of the mixture filters' Monte Carlo prediction,
+    ``em_backend`` the EM implementation of their fits (and of the PF's belief fit).
     """
     if name in ("gsf", "ngsf", "ngsf_tr", "gsf_mix", *W2MAP_CLASSES):
         return MixtureCloudFilter(name, meas, dt, rk4_step, n_particles, n_components, rho, linearization,
-                                  noise, noiseless, em_init)
+                                  noise, noiseless, em_init, em_backend)
     if name == "pf":
-        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise, belief_components)
+        return RegularizedParticleFilter(meas, dt, rk4_step, pf_particles, noise, belief_components, em_backend)
     if name == "ukf":
         return UnscentedKalmanFilter(meas, dt, rk4_step)
     raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTER_NAMES)}")
