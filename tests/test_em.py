@@ -88,7 +88,7 @@ def test_numpy_em_equals_scikit_learn_on_the_duffing_trials_own_fits(duffing_clo
 
 @pytest.mark.parametrize("options", [
     dict(init_params="k-means++"), dict(init_params="random"), dict(init_params="random_from_data"),
-    dict(n_init=3), dict(n_init=2, init_params="random", tol=1e-5), dict(max_iter=2), dict(max_iter=0),
+    dict(n_init=3), dict(n_init=2, init_params="random", tol=1e-5), dict(max_iter=2), dict(max_iter=0), dict(max_iter=0, n_init=3),
     dict(reg_covar=1e-2, tol=0.0, max_iter=30), dict(reg_covar=0.0),
 ])
 def test_numpy_em_equals_scikit_learn_for_every_start_and_stopping_option(duffing_clouds, options):

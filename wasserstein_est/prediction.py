@@ -164,7 +164,8 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
     best = None
     for weights, means, covs in starts:
         fit = em_fit(X, weights, means, covs, reg_covar=reg_covar, max_iter=max_iter, tol=tol)
-        if best is None or fit.lower_bound > best.lower_bound:  # scikit-learn keeps the first of equals
+        # scikit-learn's choice: the first of equal lower bounds, the last while all are -inf (max_iter = 0)
+        if best is None or fit.lower_bound > best.lower_bound or best.lower_bound == -np.inf:
             best = fit
     return best
 
