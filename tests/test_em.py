@@ -147,9 +147,11 @@ def test_duffing_trials_agree_between_the_backends():
     cfg = dict(steps=3, particles=400, components=4, pf_particles=300, filters=("gsf", "ngsf", "ngsf_tr"), seed=2)
     a = run_trial(DuffingConfig(**cfg, em_backend="numpy"), 1)
     b = run_trial(DuffingConfig(**cfg, em_backend="sklearn"), 1)
-    for name in cfg["filters"]:
-        np.testing.assert_allclose(a["filters"][name]["means"], b["filters"][name]["means"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(a["filters"][name]["covs"], b["filters"][name]["covs"], rtol=0, atol=1e-9)
+    # the nGSF filters' Ipopt solutions move by its tolerance (measured up to 2e-7) under any round-off change
+    # of their prior (the old path with its clouds perturbed by one ulp does the same: bench_duffing.py)
+    for name, atol in (("gsf", 1e-9), ("ngsf_tr", 1e-6), ("ngsf", 1e-6)):
+        np.testing.assert_allclose(a["filters"][name]["means"], b["filters"][name]["means"], rtol=0, atol=atol)
+        np.testing.assert_allclose(a["filters"][name]["covs"], b["filters"][name]["covs"], rtol=0, atol=atol)
 
 
 def test_breakdowns_and_bad_options_are_reported_alike():
