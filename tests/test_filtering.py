@@ -241,7 +241,8 @@ def test_run_filter_input_validation():
     cases = [
         (lambda: run_filter(g, dyn, meas, np.zeros((5, 3))), r"ys\[0\]: y must have shape \(2,\)"),
         (lambda: run_filter(g, dyn, meas, [[0.0, 0.0], [1.0]]), r"ys\[1\]: y must have shape \(2,\)"),
-        (lambda: run_filter(g, dyn, meas, np.zeros((5, 2, 1))), r"ys must have shape \(T, m\), or \(T,\) for scalars"),
+        (lambda: run_filter(g, dyn, meas, np.zeros((5, 2, 2))), r"ys must have shape \(T, m\), \(T, m, 1\) \(column "
+                                                                r"vectors\) or \(T,\) for scalars"),
         (lambda: run_filter(g, dyn, meas, np.zeros((0, 2))), "ys must have at least one row"),
         (lambda: run_filter(g, dyn, meas, [[0.0, np.nan]]), r"ys\[0\] is partly NaN"),
         (lambda: run_filter(g, dyn, meas, [["a", "b"]]), "ys must be a .* array or a sequence of rows"),
@@ -258,7 +259,8 @@ def test_run_filter_input_validation():
         (lambda: run_filter(g, dyn, meas, Y, update_first=1), "update_first must be True or False"),
         (lambda: run_filter(g, dyn, meas, Y, update=lambda p, m, y: 3.0),
          "update must return a Gaussian, a GaussianMixture or an object whose .posterior is one; got float"),
-        (lambda: run_filter(g, dyn, meas, Y, update="gsf"), "prior_mixture must be a GaussianMixture; got Gaussian"),
+        (lambda: run_filter(g, dyn, meas, Y, update="gsf"), "update='gsf' takes a GaussianMixture belief; got a Gaussian: "
+                                                             "pass update='kalman'"),
         (lambda: run_filter(Gaussian([0.0], [[1.0]]), dyn, meas, Y), "belief has state dimension 1"),
     ]
     for call, pattern in cases:

@@ -83,7 +83,7 @@ def test_run_filter_robust_bad_parameters_name_them(data):
         we.run_filter(belief, dyn, meas, ys, update="wdr", rho=-1.0)
     with pytest.raises(ValueError, match=r"c must be a finite non-negative number"):
         we.run_filter(belief, dyn, meas, ys, update="kl_robust", c=float("nan"))
-    with pytest.raises(TypeError, match=r"rho"):
+    with pytest.raises(ValueError, match=r"update='wdr' needs rho: pass rho=\.\.\. to run_filter"):
         we.run_filter(belief, dyn, meas, ys, update="wdr")
 
 

@@ -19,6 +19,8 @@ Public names by theme
 ---------------------
 Types
     Gaussian, GaussianMixture, LinearMeasurement, NonlinearMeasurement
+Ready sensors (angles declared; Stone Soup's conventions)
+    BearingRange2D, BearingRange3D, BearingOnly2D, BearingOnly3D, RangeOnly
 Closed-form updates
     kalman_update, kalman_step, kalman_gain, gain_update, kalman_update_batch,
     gsf_update, gsf_step, gsf_update_batch, mixture_noise_update,
@@ -47,7 +49,8 @@ Map-level W2 estimator
 Problem suite
     Problem, load_problem, load_suite
 Errors and warnings
-    SolverFailedError, NGSFFallbackWarning, W2MapFallbackWarning, ProblemFileError, RepairWarning
+    SolverFailedError, NGSFFallbackWarning, W2MapFallbackWarning, ProblemFileError, RepairWarning,
+    AngleWarning
 """
 
 from importlib import import_module as _import_module
@@ -61,6 +64,12 @@ _LAZY = {
     "GaussianMixture": ".distributions",
     "LinearMeasurement": ".measurement",
     "NonlinearMeasurement": ".nonlinear",
+    # ready sensors (bearing / range / elevation, Stone Soup's conventions)
+    "BearingRange2D": ".sensors",
+    "BearingRange3D": ".sensors",
+    "BearingOnly2D": ".sensors",
+    "BearingOnly3D": ".sensors",
+    "RangeOnly": ".sensors",
     # closed-form updates
     "KalmanStep": ".kalman",
     "gain_update": ".kalman",
@@ -142,6 +151,7 @@ _LAZY = {
     "W2MapFallbackWarning": ".errors",
     "ProblemFileError": ".errors",
     "RepairWarning": ".errors",
+    "AngleWarning": ".errors",
 }
 
 __all__ = sorted(_LAZY)

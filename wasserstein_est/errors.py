@@ -28,8 +28,12 @@ class W2MapFallbackWarning(UserWarning):
     """The joint W2-map fit (Ipopt) failed; the GSF-class fit was returned instead (status recorded)."""
 
 
+class AngleWarning(UserWarning):
+    """A sensor without ``angles`` saw an innovation that looks like an angle wrapping past +-pi."""
+
+
 class ProblemFileError(ValueError):
     """A problem file is malformed; the message names the file and the field."""
 
 
-__all__ = ["NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError", "W2MapFallbackWarning"]
+__all__ = ["AngleWarning", "NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError", "W2MapFallbackWarning"]

@@ -34,6 +34,8 @@ plugs in with one entry there, or is passed to :func:`run_filter` directly.
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -41,6 +43,7 @@ import numpy as np
 
 from ._validation import check_rng, freeze
 from .distributions import Gaussian, GaussianMixture
+from .errors import AngleWarning
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .gsf import gsf_step
 from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
@@ -98,6 +101,64 @@ def resolve_update(update) -> Callable:
         raise ValueError(f"update must be one of {', '.join(sorted(UPDATES))} or a callable; "
                          f"got {type(update).__name__}")
     return update
+
+
+#: The belief type each built-in update takes, and the update to suggest for the other type.
+_BELIEF_OF_UPDATE = {"kalman": "Gaussian", "wdr": "Gaussian", "kl_robust": "Gaussian", "gsf": "GaussianMixture",
+                     "ngsf": "GaussianMixture"}
+
+
+def check_update_belief(update, belief) -> None:
+    """Refuse a built-in update name given a prior of the other belief type, naming the update that takes it.
+
+    Raises
+    ------
+    ValueError
+        ``update="kalman"`` (``"wdr"``, ``"kl_robust"``) with a GaussianMixture belief (use ``"gsf"``
+        or ``"ngsf"``), or ``update="gsf"`` (``"ngsf"``) with a Gaussian (use ``"kalman"``).
+    """
+    wanted = _BELIEF_OF_UPDATE.get(update) if isinstance(update, str) else None
+    got = type(belief).__name__
+    if wanted is None or isinstance(belief, GaussianMixture if wanted == "GaussianMixture" else Gaussian):
+        return
+    if wanted == "Gaussian":
+        fix = "pass update='gsf' (or 'ngsf') for a mixture belief, or reduce it to one Gaussian first"
+    else:
+        fix = ("pass update='kalman' for a Gaussian belief, or make it a one-component mixture: "
+               "GaussianMixture([1.0], [g.mean], [g.cov])")
+    raise ValueError(f"update={update!r} takes a {wanted} belief; got a {got}: {fix}")
+
+
+def required_keywords(update: Callable) -> list[str]:
+    """The parameters of ``update(prior, meas, y, ...)`` beyond the first three that have no default."""
+    import inspect
+
+    try:
+        params = list(inspect.signature(update).parameters.values())
+    except (TypeError, ValueError):  # a builtin or C callable without a signature: nothing to check
+        return []
+    if any(p.kind is p.VAR_POSITIONAL for p in params[:3]):
+        return []
+    return [p.name for p in params[3:] if p.default is p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+
+def check_update_kwargs(update, upd: Callable, update_kwargs: dict) -> None:
+    """Refuse a call of ``run_filter`` that lacks an argument the update needs, naming the fix.
+
+    Raises
+    ------
+    ValueError
+        E.g. ``update="wdr"`` without ``rho``: "pass rho= to run_filter (it forwards its other
+        keyword arguments to the update)".
+    """
+    missing = [k for k in required_keywords(upd) if k not in update_kwargs]
+    if not missing:
+        return
+    name = repr(update) if isinstance(update, str) else getattr(upd, "__name__", type(upd).__name__)
+    given = ", ".join(sorted(update_kwargs)) or "none"
+    example = ", ".join(f"{k}=..." for k in missing)
+    raise ValueError(f"update={name} needs {', '.join(missing)}: pass {example} to run_filter, which forwards "
+                     f"its other keyword arguments to every update call (update keywords given: {given})")
 
 
 def apply_update(update: Callable, prior, meas, y, **kwargs) -> UpdateOutcome:
@@ -167,8 +228,11 @@ def _rows(values, name: str) -> list:
         arr = np.asarray(values, dtype=float)
         if arr.ndim == 1:
             arr = arr[:, None]  # (T,): one scalar per step
+        elif arr.ndim == 3 and arr.shape[2] == 1:
+            arr = arr[:, :, 0]  # (T, m, 1): FilterPy's column vectors stacked
         if arr.ndim != 2:
-            raise ValueError(f"{name} must have shape (T, m), or (T,) for scalars; got {values.shape}")
+            raise ValueError(f"{name} must have shape (T, m), (T, m, 1) (column vectors) or (T,) for scalars; "
+                             f"got {values.shape}")
         nan = np.isnan(arr)  # vectorized: one pass over all rows
         missing = nan.all(axis=1)
         partly = np.flatnonzero(nan.any(axis=1) & ~missing)
@@ -179,7 +243,7 @@ def _rows(values, name: str) -> list:
         return [None if m else r for m, r in zip(missing.tolist(), arr)]
     else:
         try:
-            rows = [None if r is None else np.atleast_1d(np.asarray(r, dtype=float)) for r in values]
+            rows = [None if r is None else _column_as_row(np.atleast_1d(np.asarray(r, dtype=float))) for r in values]
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{name} must be a (T, m) array or a sequence of rows (None for a missing one); "
                              f"{exc}") from None
@@ -193,6 +257,57 @@ def _rows(values, name: str) -> list:
             raise ValueError(f"{name}[{k}] is partly NaN; a row is all NaN (no measurement) or finite")
         out.append(r)
     return out
+
+
+def _column_as_row(r: np.ndarray) -> np.ndarray:
+    """A column vector (m, 1) (FilterPy's measurement shape) as the row (m,); any other shape unchanged."""
+    return r[:, 0] if r.ndim == 2 and r.shape[1] == 1 else r
+
+
+#: :func:`angle_like_outputs`: an innovation farther than this many predicted standard deviations...
+ANGLE_FAR_SIGMA = 5.0
+#: ... that wrapping to [-pi, pi) brings within this many is taken for a forgotten angle.
+ANGLE_NEAR_SIGMA = 3.0
+
+
+def angle_like_outputs(meas, prior, y) -> list[tuple[int, float]]:
+    r"""Outputs of a sensor without ``angles`` whose innovation looks like an angle past :math:`\pm\pi`.
+
+    With the first-order prediction :math:`\hat y = g(\bar x)`, :math:`S = J P J^T + R`
+    (:math:`\bar x, P` the prior's mean and covariance, :math:`J` the Jacobian at
+    :math:`\bar x`), output :math:`j` is flagged when :math:`|\nu_j| > \pi` for
+    :math:`\nu = y - \hat y`, :math:`|\nu_j| > 5 \sqrt{S_{jj}}` (implausible as it is) and
+    :math:`|\operatorname{wrap}(\nu_j)| \le 3 \sqrt{S_{jj}}` (plausible once wrapped to
+    :math:`[-\pi, \pi)`): a bearing crossing :math:`\pm 180^\circ` on a sensor that
+    subtracts it as a plain number.
+
+    Returns
+    -------
+    list of (int, float)
+        ``(j, nu_j)`` per flagged output; empty for a linear sensor or one with
+        ``angles`` (or a ``residual``).
+    """
+    if not isinstance(meas, NonlinearMeasurement) or meas.wraps:
+        return []
+    g, J = meas.evaluate(prior.mean[None])
+    nu = y - g[0]
+    far = np.abs(nu) > math.pi
+    if not far.any():
+        return []
+    sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J[0], prior.cov, J[0]) + np.diag(meas.R), 0.0))
+    wrapped = np.mod(nu + math.pi, 2 * math.pi) - math.pi
+    flag = far & (np.abs(nu) > ANGLE_FAR_SIGMA * sd) & (np.abs(wrapped) <= ANGLE_NEAR_SIGMA * sd)
+    return [(int(j), float(nu[j])) for j in np.flatnonzero(flag)]
+
+
+def _warn_angle(k: int, flagged: list) -> None:
+    j, nu = flagged[0]
+    warnings.warn(
+        f"ys[{k}]: output {j} of the sensor differs from its prediction by {nu:.4g}, about {nu / (2 * math.pi):.2g} "
+        f"turn(s), and is {abs(nu):.3g} > pi: if it is an angle in radians, declare it with "
+        f"NonlinearMeasurement(..., angles=[{j}]) or use a ready sensor (we.BearingRange2D, we.BearingOnly2D, ...); "
+        "without it the innovation is not wrapped and the filter can diverge (warned once per run)",
+        AngleWarning, stacklevel=3)
 
 
 def _predict_options(method, options: dict | None) -> dict:
@@ -230,8 +345,9 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         last one is unused).
     meas : LinearMeasurement, NonlinearMeasurement, a sequence of T of them, or a callable k -> one
         Step k updates with ``meas[k]`` (time-varying C and R).
-    ys : array-like (T, m), or (T,) for a scalar sensor, or a sequence of T rows
-        ``None`` or an all-NaN row means no measurement at that step.
+    ys : array-like (T, m), (T, m, 1), or (T,) for a scalar sensor, or a sequence of T rows
+        ``None`` or an all-NaN row means no measurement at that step.  Column
+        vectors (m, 1), FilterPy's measurement shape, are read as rows (m,).
     update : str or callable
         A name in :data:`UPDATES` (``"kalman"``, ``"gsf"``, ``"ngsf"``,
         ``"w2map"``, ``"wdr"``, ``"kl_robust"``) or
@@ -251,7 +367,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         turned into one Generator for the whole run.
     **update_kwargs
         Passed to every update call (e.g. ``linearization="first-order"``,
-        ``covariance_form``, ``trust_region``).
+        ``covariance_form``, ``trust_region``; ``rho=`` for ``"wdr"``, ``c=``
+        for ``"kl_robust"``, which require them).
 
     Returns
     -------
@@ -263,7 +380,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     ValueError
         On a bad ``ys`` (no rows, partly-NaN rows, a row of the wrong width
         for its sensor, named ``ys[k]``), a schedule of the wrong length or
-        type, an unknown update name, or any error of predict or the update.
+        type, an unknown update name, an update given the other belief type
+        (the message names the update that takes it), a keyword the update
+        requires and that is missing (e.g. ``rho`` of ``"wdr"``), or any error
+        of predict or the update.
 
     Notes
     -----
@@ -297,6 +417,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
     upd = resolve_update(update)
+    check_update_kwargs(update, upd, update_kwargs)
     rows = _rows(ys, "ys")
     T = len(rows)
     dyn_at = _schedule(dynamics, "dynamics", T, (LinearDynamics, NonlinearDynamics))
@@ -317,6 +438,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
 
     priors, posts, lls, statuses, results = [], [], [], [], []
+    angle_warned = False
     for k in range(T):
         prior = belief if update_first else step_predict(belief, k)
         m_k = meas_at(k)
@@ -327,6 +449,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
                 y = m_k.check_y(rows[k])
             except ValueError as exc:
                 raise ValueError(f"ys[{k}]: {exc}") from None
+            check_update_belief(update, prior)  # the prior: a Monte Carlo prediction turns a Gaussian into a mixture
+            if not angle_warned and (flagged := angle_like_outputs(m_k, prior, y)):
+                _warn_angle(k, flagged)
+                angle_warned = True
             out = apply_update(upd, prior, m_k, y, **update_kwargs)
             post, ll, status, res = out.posterior, out.log_likelihood, out.status, out.result
         priors.append(prior)

@@ -33,7 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from .distributions import GaussianMixture
+from .distributions import Gaussian, GaussianMixture
 from ._validation import as_measurement_batch
 from .kalman import CovarianceForm, LinearUpdateBatch, check_linearization, linear_update_batch, measurement_batch
 from .measurement import LinearMeasurement
@@ -60,7 +60,10 @@ class GSFStep:
 
 def _check_mixture_pair(prior: GaussianMixture, meas) -> None:
     if not isinstance(prior, GaussianMixture):
-        raise ValueError(f"prior_mixture must be a GaussianMixture; got {type(prior).__name__}")
+        fix = (": a Gaussian prior takes the Kalman update, kalman_step (update='kalman' in run_filter), or make "
+               "it a one-component mixture GaussianMixture([1.0], [g.mean], [g.cov])" if isinstance(prior, Gaussian)
+               else "")
+        raise ValueError(f"prior_mixture must be a GaussianMixture; got {type(prior).__name__}{fix}")
     if not isinstance(meas, (LinearMeasurement, NonlinearMeasurement)):
         raise ValueError(f"meas must be a LinearMeasurement or NonlinearMeasurement; got {type(meas).__name__}")
     meas.check_state_dim(prior.dim, "prior_mixture")

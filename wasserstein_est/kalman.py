@@ -29,7 +29,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from ._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
-from .distributions import Gaussian, _LOG_2PI
+from .distributions import Gaussian, GaussianMixture, _LOG_2PI
 from .linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
 from .measurement import LinearMeasurement
 from .nonlinear import LINEARIZATIONS, NonlinearMeasurement, component_models, innovation_residual
@@ -379,7 +379,9 @@ def _fast_y(y, meas) -> np.ndarray:
 
 def _check_pair(prior: Gaussian, meas, *, allow_nonlinear: bool = False) -> None:
     if not isinstance(prior, Gaussian):
-        raise ValueError(f"prior must be a Gaussian; got {type(prior).__name__}")
+        fix = (": a mixture prior takes the Gaussian sum filter, gsf_step (update='gsf' in run_filter)"
+               if isinstance(prior, GaussianMixture) else "")
+        raise ValueError(f"prior must be a Gaussian; got {type(prior).__name__}{fix}")
     kinds = (LinearMeasurement, NonlinearMeasurement) if allow_nonlinear else (LinearMeasurement,)
     if not isinstance(meas, kinds):
         names = " or ".join(k.__name__ for k in kinds)
