@@ -82,6 +82,26 @@ def test_a_rerun_into_a_finished_campaign_is_refused_unless_resume_or_force(tmp_
         run(Toy(), tmp_path / "other")
 
 
+def test_continue_same_continues_only_the_same_configuration(tmp_path):
+    run(Toy(seed=1), tmp_path)
+    before = (tmp_path / "trials.jsonl").read_bytes()
+    CALLS.clear()
+    recs = run(Toy(seed=1), tmp_path, continue_same=True)  # finished: nothing runs, the records come back
+    assert CALLS == [] and [r["values"] for r in recs] == [expected_values(Toy(seed=1), t) for t in range(4)]
+    assert (tmp_path / "trials.jsonl").read_bytes() == before
+    assert len(run(Toy(seed=1), tmp_path, n=6, continue_same=True)) == 6 and sorted(CALLS) == [4, 5]
+    with pytest.raises(engine.CampaignConfigMismatch, match=r"refusing to overwrite .*: it holds a campaign of another "
+                                                            r"configuration \(seed: saved 1, given 2; steps: saved 3, "
+                                                            r"given 5\)") as exc:
+        run(Toy(seed=2, steps=5), tmp_path, continue_same=True)
+    assert exc.value.differences == {"seed": (1, 2), "steps": (3, 5)}
+    with pytest.raises(CampaignError, match=r"cannot continue .* with 2 trial\(s\): it is a campaign of 6"):
+        run(Toy(seed=1), tmp_path, n=2, continue_same=True)
+    (tmp_path / "config.json").write_text("{")  # unreadable: not known to be the same campaign
+    with pytest.raises(CampaignError, match=r"refusing to overwrite .*not empty"):
+        run(Toy(seed=1), tmp_path, continue_same=True)
+
+
 @pytest.mark.parametrize(
     "damage, pattern",
     [

@@ -33,15 +33,60 @@ def one_error_line(capsys) -> str:
     return err[0][len(PROG):]
 
 
-def test_a_rerun_is_refused_unless_resume_or_force(tmp_path, capsys):
+def test_a_rerun_with_the_same_options_reprints_the_summary_and_changes_no_trial(tmp_path, capsys):
     finished_campaign(tmp_path)
     before = (tmp_path / "trials.jsonl").read_bytes()
-    assert duffing(tmp_path) == 2
-    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it is not empty (config.json, trials.jsonl); ")
+    assert duffing(tmp_path) == 0
+    out, err = capsys.readouterr()
+    assert (tmp_path / "trials.jsonl").read_bytes() == before  # nothing rerun, nothing rewritten
+    assert "UKF" in out and "(1 trial(s), seed 0, 3 steps" in out  # the summary, with the figures' names
+    # the summary printed is the one of the stored trial, recomputed from it
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert f"{summary['filters']['ukf']['rmse']:.4f}" in out
+    assert err == (f"{PROG}{tmp_path} holds this campaign (the same options): 1 of 1 trial(s) done; nothing to run, "
+                   "its summary follows\n")
+
+
+def test_a_rerun_with_more_trials_finishes_the_missing_ones_only(tmp_path, capsys, monkeypatch):
+    finished_campaign(tmp_path)
+    before = (tmp_path / "trials.jsonl").read_bytes()
+    from wasserstein_est.experiments.duffing import campaign as duffing_campaign
+
+    calls = []
+    real = duffing_campaign.run_trial
+    monkeypatch.setattr(duffing_campaign, "run_trial", lambda cfg, t: calls.append(t) or real(cfg, t))
+    assert duffing(tmp_path, "--trials", "2", "--workers", "1") == 0
+    assert calls == [1]  # trial 0 was finished: only trial 1 ran
+    lines = (tmp_path / "trials.jsonl").read_bytes()
+    assert lines.startswith(before) and len(lines.splitlines()) == 2
+
+
+def test_a_different_configuration_is_refused_naming_the_flags(tmp_path, capsys):
+    finished_campaign(tmp_path)
+    before = (tmp_path / "trials.jsonl").read_bytes()
+    assert duffing(tmp_path, "--seed", "9", "--steps", "4") == 2
+    assert one_error_line(capsys) == (
+        f"refusing to overwrite {tmp_path}: it holds a campaign run with other options, --seed 0 (saved) vs 9 "
+        "(given); --steps 3 (saved) vs 4 (given); rerun with its options to continue it, choose another --out, "
+        "or pass --force to discard it")
     assert (tmp_path / "trials.jsonl").read_bytes() == before
     assert duffing(tmp_path, "--force", "--seed", "9") == 0
     recs = [json.loads(line) for line in (tmp_path / "trials.jsonl").read_text().splitlines()]
     assert len(recs) == 1 and json.loads((tmp_path / "config.json").read_text())["config"]["seed"] == 9
+
+
+def test_fewer_trials_than_the_campaign_holds_is_refused_naming_trials(tmp_path, capsys):
+    assert duffing(tmp_path, "--trials", "2", "--workers", "1") == 0
+    capsys.readouterr()
+    assert duffing(tmp_path, "--trials", "1") == 2
+    assert one_error_line(capsys) == (f"cannot continue {tmp_path} with 1 trial(s): it is a campaign of 2; "
+                                      "pass at least 2 (--trials 2)")
+
+
+def test_a_folder_that_holds_no_campaign_is_refused(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert duffing(tmp_path) == 2
+    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it is not empty (notes.txt); ")
 
 
 @pytest.mark.parametrize("damage, message", [

@@ -82,14 +82,20 @@ def test_records_are_the_trial_function_rounded_and_the_kf_is_recomputed(tmp_pat
 def test_resume_extends_the_campaign_and_keeps_the_finished_trials(tmp_path, capsys):
     assert robust(tmp_path, "--trials", "1", "--settings", "small_tv") == 0
     first = (tmp_path / "trials.jsonl").read_bytes()
-    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv") == 2
-    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it is not empty")
-    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume") == 0
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv") == 0  # the same options: continued
     lines = (tmp_path / "trials.jsonl").read_bytes()
     assert lines.startswith(first) and len(lines.splitlines()) == 2
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume") == 0  # --resume: the same
+    assert (tmp_path / "trials.jsonl").read_bytes() == lines
     capsys.readouterr()
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--seed", "5") == 2
+    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it holds a campaign run with other "
+                                             "options, --seed 2018 (saved) vs 5 (given); ")
     assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume", "--seed", "5") == 2
-    assert "its configuration differs in seed" in one_error_line(capsys)
+    assert one_error_line(capsys).startswith(f"cannot resume {tmp_path}: it holds a campaign run with other options, "
+                                             "--seed 2018 (saved) vs 5 (given)")
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--rhos", "0.1", "0.3") == 2
+    assert "--rhos 0.1,0.2 (saved) vs 0.1,0.3 (given)" in one_error_line(capsys)
     assert robust(tmp_path, "--trials", "1", "--settings", "small_tv", "--force", "--seed", "5") == 0
     assert len((tmp_path / "trials.jsonl").read_bytes().splitlines()) == 1
 
@@ -129,11 +135,20 @@ def test_a_file_as_results_folder_is_a_one_line_error(tmp_path, capsys):
     assert "f" in one_error_line(capsys)
 
 
+@pytest.mark.parametrize("argv", [["0.1", "0.15", "0.2"], ["0.1,0.15,0.2"], ["0.1,0.15", "0.2"], ["0.1,", "0.15", "0.2"]])
+def test_rhos_and_cs_take_spaces_or_commas(argv):
+    from wasserstein_est.cli import build_parser
+
+    args = build_parser().parse_args(["robust", "--rhos", *argv, "--cs", *argv])
+    assert args.rhos == args.cs == (0.1, 0.15, 0.2)
+    assert build_parser().parse_args(["robust"]).rhos == RobustConfig().rhos  # the default unchanged
+
+
 def test_bad_float_list_is_an_argparse_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         robust(tmp_path, "--rhos", "0.1,x")
     assert exc.value.code == 2
-    assert "--rhos must be comma-separated numbers like 0.1,0.15; got '0.1,x'" in capsys.readouterr().err
+    assert "--rhos must be numbers like 0.1 0.15 or 0.1,0.15; got '0.1,x'" in capsys.readouterr().err
 
 
 def test_validate_record_names_what_is_wrong():

@@ -135,15 +135,33 @@ def _available_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _flag_value(value) -> str:
+    """A configuration value as it is typed on the command line (lists comma-separated)."""
+    if isinstance(value, list):
+        return ",".join(_flag_value(v) for v in value)
+    return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _mismatch_message(exc, resume: bool) -> str:
+    """A :class:`CampaignConfigMismatch` with the differing fields as this command's flags."""
+    flags = "; ".join(f"--{k.replace('_', '-')} {_flag_value(saved)} (saved) vs {_flag_value(given)} (given)"
+                      for k, (saved, given) in exc.differences.items())
+    verb = "cannot resume" if resume else "refusing to overwrite"
+    return (f"{verb} {exc.path}: it holds a campaign run with other options, {flags}; rerun with its options "
+            "to continue it, choose another --out, or pass --force to discard it")
+
+
 def _run_campaign_command(prog: str, run_campaign, config, args, workers: int):
     """Run a campaign for a CLI command; ``(records, None)``, or ``(None, exit code)`` after its one-line message.
 
     Progress: a bar on a terminal, one whole line per finished trial in a log file
     (never a bar sharing a line with the table), nothing with ``--quiet``.  A
-    :class:`CampaignError` is one line and exit 2; Ctrl-C is exit 130 with the
-    complete trials kept.
+    folder holding the same campaign is continued (a finished one runs nothing
+    and its summary is printed again); one holding another configuration is
+    refused with the differing options named.  A :class:`CampaignError` is one
+    line and exit 2; Ctrl-C is exit 130 with the complete trials kept.
     """
-    from .experiments.campaign import CampaignError, CampaignInterrupted
+    from .experiments.campaign import CampaignConfigMismatch, CampaignError, CampaignInterrupted
 
     bar = None
     progress = None
@@ -152,20 +170,39 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int):
 
         bar = tqdm(total=args.trials, desc="trials done", unit="trial", file=sys.stderr, leave=False)
 
-        def progress(done, total):
+        def show(done, total):
             bar.n = done
             bar.refresh()
     elif not args.quiet:
 
-        def progress(done, total):
+        def show(done, total):
             print(f"{prog}: trials done {done}/{total}", file=sys.stderr, flush=True)
 
     def notify(message):
         (bar.write if bar is not None else print)(f"{prog}: {message}", file=sys.stderr)
 
+    started = []
+
+    def progress(done, total):
+        if not started:  # the engine's first call: the trials found finished in --out
+            started.append(done)
+            if done and not args.force:
+                rest = total - done
+                notify(f"{args.out} holds this campaign (the same options): {done} of {total} trial(s) done; "
+                       + (f"running the {rest} missing" if rest else "nothing to run, its summary follows"))
+        if not args.quiet:
+            show(done, total)
+
     try:
         records = run_campaign(config, args.out, trials=args.trials, workers=workers, scheduler=args.scheduler,
-                               resume=args.resume, force=args.force, progress=progress, notify=notify)
+                               resume=args.resume, force=args.force, continue_same=True, progress=progress,
+                               notify=notify)
+    except CampaignConfigMismatch as exc:
+        if bar is not None:
+            bar.close()
+            bar = None
+        print(f"{prog}: {_mismatch_message(exc, args.resume)}", file=sys.stderr)
+        return None, 2
     except CampaignError as exc:
         if bar is not None:
             bar.close()
@@ -224,12 +261,21 @@ def _cmd_duffing(args) -> int:
 def _parse_floats(option: str):
     def parse(text: str) -> tuple[float, ...]:
         try:
-            vals = tuple(float(v) for v in text.split(","))
+            vals = tuple(float(v) for v in text.split(",") if v.strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{option} must be comma-separated numbers like 0.1,0.15; got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"{option} must be numbers like 0.1 0.15 or 0.1,0.15; got {text!r}") from None
+        if not vals:
+            raise argparse.ArgumentTypeError(f"{option} must be numbers like 0.1 0.15 or 0.1,0.15; got {text!r}")
         return vals
 
     return parse
+
+
+class _JoinFloats(argparse.Action):
+    """``--rhos 0.1 0.15 0.2`` and ``--rhos 0.1,0.15,0.2`` (or a mix) give one tuple of floats."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, tuple(v for chunk in values for v in chunk))
 
 
 def _cmd_robust(args) -> int:
@@ -370,12 +416,12 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--out", default="results/robust", help="results folder (default: results/robust)")
     rob.add_argument("--trials", type=int, default=6, help="independent Monte Carlo trials (default 6; the paper: 500)")
     rob.add_argument("--T", type=int, default=rc.T, help=f"time steps per trajectory (default {rc.T}, as the paper)")
-    rob.add_argument("--rhos", type=_parse_floats("--rhos"), default=rc.rhos,
-                     help="comma-separated W2 radii of the Wasserstein filter (default 0.15; the paper's grid "
-                     "0.1,0.11,...,0.2); the best is reported")
-    rob.add_argument("--cs", type=_parse_floats("--cs"), default=rc.cs,
-                     help="comma-separated relative-entropy tolerances of the KL filter (default the paper's grid "
-                     "1e-4,1.1e-4,...,2e-4); the best is reported")
+    rob.add_argument("--rhos", type=_parse_floats("--rhos"), nargs="+", action=_JoinFloats, default=rc.rhos,
+                     metavar="RHO", help="W2 radii of the Wasserstein filter, space- or comma-separated "
+                     "(default 0.15; the paper's grid 0.1,0.11,...,0.2); the best is reported")
+    rob.add_argument("--cs", type=_parse_floats("--cs"), nargs="+", action=_JoinFloats, default=rc.cs,
+                     metavar="C", help="relative-entropy tolerances of the KL filter, space- or comma-separated "
+                     "(default the paper's grid 1e-4,1.1e-4,...,2e-4); the best is reported")
     rob.add_argument("--settings", default=None,
                      help="comma-separated subset of small_fix,small_tv,large_fix,large_tv (default: all four)")
     rob.add_argument("--fw-tol", type=float, default=rc.fw_tol,

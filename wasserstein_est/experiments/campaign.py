@@ -9,8 +9,11 @@ to ``trials.jsonl`` in the results folder (one JSON line, flushed and fsynced).
 What is guaranteed
 ------------------
 - *Nothing finished is overwritten or dropped.*  A non-empty folder is refused
-  unless ``resume`` (continue it) or ``force`` (discard it) is given; ``resume``
-  without a readable ``config.json`` is refused and leaves every file as it is.
+  unless ``resume`` (continue it) or ``force`` (discard it) is given, or
+  ``continue_same`` and it holds a campaign of the same configuration (then it
+  is continued; a different configuration is refused with the fields named,
+  :class:`CampaignConfigMismatch`); ``resume`` without a readable
+  ``config.json`` is refused and leaves every file as it is.
 - *Nothing foreign is mixed in.*  Every record carries the campaign's
   ``fingerprint`` (:func:`fingerprint`: a hash of the configuration, seed
   included).  On resume each line is validated: UTF-8 JSON object, ``trial`` an
@@ -42,7 +45,8 @@ not change any number.  Serial runs and worker processes use one BLAS thread
 Interface
 ---------
 ``run_campaign(config, trial_fn, n_trials, out, *, workers=1, scheduler=None,
-resume=False, force=False, validate=None, progress=None, notify=None)``
+resume=False, force=False, continue_same=False, validate=None, progress=None,
+notify=None)``
 returns the records sorted by trial.  ``progress(done, total)`` is called at the
 start and after each trial; ``notify(message)`` receives one-line reports
 (rejected records, a stale lock taken over); without it they are issued as
@@ -89,6 +93,18 @@ _ADDRESS = re.compile(r"^(?:(tcp|tls|ws|wss|inproc|ucx)://)?(\[[0-9a-fA-F:]+\]|[
 
 class CampaignError(ValueError):
     """A campaign cannot start or go on (bad options, folder or file problems, unreachable scheduler)."""
+
+
+class CampaignConfigMismatch(CampaignError):
+    """The results folder holds a campaign of another configuration.
+
+    ``differences`` maps each differing configuration field to ``(saved, given)``
+    (JSON values), so that a command line can name its own options.
+    """
+
+    def __init__(self, message: str, path: Path, differences: dict):
+        super().__init__(message)
+        self.path, self.differences = path, differences
 
 
 class CampaignWarning(UserWarning):
@@ -378,7 +394,53 @@ def _read_saved_config(out: Path) -> tuple[dict, int | None]:
         raise CampaignError(f"cannot resume {out}: cannot read {CONFIG_FILE}: {exc.strerror or exc}") from None
 
 
-def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, validate, fp: str, notify):
+def _differences(old: dict, new: dict) -> dict:
+    """Configuration fields whose saved and given values differ: field -> (saved, given)."""
+    return {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+
+
+def _check_trial_count(out: Path, n_trials: int, old_trials) -> None:
+    if isinstance(old_trials, int) and n_trials < old_trials:
+        raise CampaignError(
+            f"cannot continue {out} with {n_trials} trial(s): it is a campaign of {old_trials}; "
+            f"pass at least {old_trials} (--trials {old_trials})"
+        )
+
+
+def _same_campaign(out: Path, new: dict, n_trials: int) -> bool:
+    """Whether ``out`` holds a campaign of configuration ``new`` (for ``continue_same``).
+
+    False when its ``config.json`` is missing or unreadable (then the folder is
+    refused as any other non-empty folder).
+
+    Raises
+    ------
+    CampaignConfigMismatch
+        If it holds a campaign of another configuration (the fields named).
+    CampaignError
+        If it is a campaign of more trials than ``n_trials``.
+    """
+    if not (out / CONFIG_FILE).is_file():
+        return False
+    try:
+        old, old_trials = _read_saved_config(out)
+    except CampaignError:
+        return False
+    if not isinstance(old, dict):
+        return False
+    diff = _differences(old, new)
+    if diff:
+        raise CampaignConfigMismatch(
+            f"refusing to overwrite {out}: it holds a campaign of another configuration ("
+            + "; ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items())
+            + "); rerun with its configuration to continue it, choose another folder, or discard it with "
+            "--force (force=True from Python)", out, diff)
+    _check_trial_count(out, n_trials, old_trials)
+    return True
+
+
+def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, validate, fp: str, notify,
+             continue_same: bool = False):
     trials_path = out / TRIALS_FILE
     for name in (TRIALS_FILE, CONFIG_FILE):
         p = out / name
@@ -386,6 +448,8 @@ def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, valida
             raise CampaignError(f"{p} is not a file; move it away to use this folder")
     existing = _campaign_files(out)
     new = config_dict(config)
+    if existing and not resume and not force:
+        resume = continue_same and _same_campaign(out, new, n_trials)
     if existing and not resume and not force:
         raise CampaignError(
             f"refusing to overwrite {out}: it is not empty ({', '.join(existing[:5])}"
@@ -395,17 +459,13 @@ def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, valida
     done: dict = {}
     if resume and existing:
         old, old_trials = _read_saved_config(out)
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        diff = _differences(old, new)
         if diff:
-            raise CampaignError(
+            raise CampaignConfigMismatch(
                 f"cannot resume {out}: its configuration differs in {', '.join(diff)} "
-                f"(saved {', '.join(f'{k}={old.get(k)!r}' for k in diff)})"
+                f"(saved {', '.join(f'{k}={old.get(k)!r}' for k in diff)})", out, diff
             )
-        if isinstance(old_trials, int) and n_trials < old_trials:
-            raise CampaignError(
-                f"cannot resume {out} with {n_trials} trial(s): it is a campaign of {old_trials}; "
-                f"pass at least {old_trials}"
-            )
+        _check_trial_count(out, n_trials, old_trials)
         scanned = scan_trials(trials_path, n_trials=n_trials, fp=fp, validate=validate, config=config)
         if scanned.rejected:
             _quarantine(out, scanned)
@@ -553,6 +613,7 @@ def run_campaign(
     scheduler: str | None = None,
     resume: bool = False,
     force: bool = False,
+    continue_same: bool = False,
     validate: Callable | None = None,
     progress: Callable | None = None,
     notify: Callable | None = None,
@@ -579,6 +640,12 @@ def run_campaign(
         Continue the campaign in ``out``: validated records are kept, the rest rerun.
     force : bool
         Discard the campaign in ``out`` (its ``config.json`` and trials) and start over.
+    continue_same : bool
+        A folder that holds a campaign of this very configuration (the same
+        :func:`fingerprint`) is continued as with ``resume`` (a finished one
+        runs nothing); a folder holding another configuration raises
+        :class:`CampaignConfigMismatch`, any other non-empty folder the usual
+        refusal.  (The command line passes True: rerunning a command is safe.)
     validate : callable, optional
         ``validate(config, record)`` raising ValueError if a stored record is incomplete.
     progress : callable, optional
@@ -617,7 +684,7 @@ def run_campaign(
                 state = "not running" if not lock.stale_pid.isdigit() or not _pid_alive(int(lock.stale_pid)) \
                     else "running but not holding the lock"
                 notify(f"took over a stale lock of {out} left by pid {lock.stale_pid} ({state})")
-            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify)
+            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify, continue_same)
             todo = [t for t in range(n_trials) if t not in done]
             trials_path = out / TRIALS_FILE
             if progress is not None:

@@ -77,6 +77,7 @@ def run_campaign(
     scheduler: str | None = None,
     resume: bool = False,
     force: bool = False,
+    continue_same: bool = False,
     progress=None,
     notify=None,
 ) -> list[dict]:
@@ -98,6 +99,8 @@ def run_campaign(
         Continue the campaign in ``out`` (validated records kept, the rest rerun).
     force : bool
         Discard the campaign in ``out`` and start over.
+    continue_same : bool
+        Continue ``out`` if it holds a campaign of this configuration (see the engine).
     progress : callable, optional
         ``progress(done, total)`` in trials.
     notify : callable, optional
@@ -111,7 +114,8 @@ def run_campaign(
         On Ctrl-C, with the complete trials kept.
     """
     records = _run_campaign(config, _trial, trials, out, workers=workers, scheduler=scheduler, resume=resume,
-                            force=force, validate=validate_record, progress=progress, notify=notify)
+                            force=force, continue_same=continue_same, validate=validate_record, progress=progress,
+                            notify=notify)
     _record_version(Path(out) / CONFIG_FILE)
     return records
 

@@ -29,6 +29,18 @@ METRIC_COLUMNS = (
 )
 
 
+#: Filter code (``--filters``, ``summary.json``, ``metrics.csv``) -> the name the console tables and the
+#: figures show (one vocabulary).
+DISPLAY_NAMES = {"gsf": "GSF", "ngsf": "nGSF (paper)", "ngsf_tr": "nGSF, trust region", "pf": "particle filter",
+                 "ukf": "UKF", "gsf_mix": "GSF, mixture-noise model", "w2map": "W2 map (GSF class)",
+                 "enkf": "EnKF (affine W2 map)", "w2map_joint": "W2 map (joint fit)"}
+
+
+def display_name(code: str) -> str:
+    """The display name of a filter code (the code itself for an unknown one)."""
+    return DISPLAY_NAMES.get(code, code)
+
+
 def nees_band(n_trials: int, dim: int = 2, level: float = 0.95) -> tuple[float, float]:
     """Two-sided chi-square band of the ANEES over ``n_trials`` trials."""
     a = (1 - level) / 2
@@ -128,9 +140,9 @@ def format_paired(summary: dict) -> str:
     paired = summary.get("paired_vs_gsf")
     if not paired:
         return ""
-    lines = [["filter - gsf", "dRMSE [95% CI]", "dEnergy score [95% CI]", "dLog score [95% CI]", "trials"]]
+    lines = [["filter - GSF", "dRMSE [95% CI]", "dEnergy score [95% CI]", "dLog score [95% CI]", "trials"]]
     for name, d in paired["filters"].items():
-        lines.append([name, _ci(d["rmse"]), _ci(d["energy_score"]), _ci(d["log_score"], "{:+.3g}"),
+        lines.append([display_name(name), _ci(d["rmse"]), _ci(d["energy_score"]), _ci(d["log_score"], "{:+.3g}"),
                       str(d["rmse"]["n"])])
     widths = [max(len(r[i]) for r in lines) for i in range(len(lines[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
@@ -147,7 +159,7 @@ def format_summary(summary: dict) -> str:
         def v(key, fmt="{:.4f}"):
             return "-" if f[key] is None else fmt.format(f[key])
 
-        row = [name, v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", "{:.2f}"),
+        row = [display_name(name), v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", "{:.2f}"),
                v("anees_percent_steps_in_band", "{:.0f}%"), v("mean_trace_P"), v("mean_w2sq_to_truth"),
                v("mean_energy_score"), v("mean_log_score", "{:.3g}"), v("ms_per_step", "{:.1f}"),
                str(f["failed_trials"])]
@@ -180,17 +192,18 @@ def write_metrics_csv(records: list[dict], path: Path) -> None:
 
 _COLORS = {"gsf": "tab:blue", "ngsf": "tab:red", "ngsf_tr": "tab:orange", "pf": "tab:green", "ukf": "tab:purple",
            "gsf_mix": "tab:cyan", "w2map": "tab:brown", "enkf": "tab:olive", "w2map_joint": "tab:pink"}
-_LABELS = {"gsf": "GSF", "ngsf": "nGSF (paper)", "ngsf_tr": "nGSF, trust region", "pf": "particle filter",
-           "ukf": "UKF", "gsf_mix": "GSF, mixture-noise model", "w2map": "W2 map (GSF class)",
-           "enkf": "EnKF (affine W2 map)",
-           "w2map_joint": "W2 map (joint fit)"}
+_LABELS = DISPLAY_NAMES
+
+
+def _ellipse_points(mean, cov, scale: float = 2.0) -> np.ndarray:
+    """Points (2, 100) of the ``scale``-sigma ellipse of N(mean, cov)."""
+    lam, U = np.linalg.eigh(cov)
+    t = np.linspace(0, 2 * np.pi, 100)
+    return mean[:, None] + (U * (scale * np.sqrt(np.clip(lam, 0, None)))) @ np.vstack([np.cos(t), np.sin(t)])
 
 
 def _ellipse(ax, mean, cov, color, alpha=0.8):
-    lam, U = np.linalg.eigh(cov)
-    t = np.linspace(0, 2 * np.pi, 100)
-    pts = mean[:, None] + (U * (2.0 * np.sqrt(np.clip(lam, 0, None)))) @ np.vstack([np.cos(t), np.sin(t)])
-    ax.plot(*pts, color=color, lw=1.0, alpha=alpha)
+    ax.plot(*_ellipse_points(mean, cov), color=color, lw=1.0, alpha=alpha)
 
 
 def _legend_outside(fig, ax_or_handles, **kw):
@@ -219,12 +232,16 @@ def figure_clouds(config: DuffingConfig, path: Path) -> None:
     ax.set_title("Initial and propagated state uncertainty (paper's Fig. 1)")
     _legend_outside(fig, ax, markerscale=4)
     both = np.vstack([cloud0, cloud1])
-    lo, hi = np.percentile(both, 0.5, axis=0), np.percentile(both, 99.5, axis=0)
-    pad = 0.15 * (hi - lo)
+    rings = np.hstack([_ellipse_points(mix.means[i], mix.covs[i]) for i in range(mix.n_components)])
+    # every ellipse whole; the clouds to their 0.5-99.5% range (a few far particles may fall outside)
+    lo = np.minimum(np.percentile(both, 0.5, axis=0), rings.min(axis=1))
+    hi = np.maximum(np.percentile(both, 99.5, axis=0), rings.max(axis=1))
+    pad = 0.08 * (hi - lo)
     ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-    ax.text(0.01, 0.01, "axes clipped to the 0.5-99.5% range of the clouds", transform=ax.transAxes,
-            fontsize=7, color="0.4")
+    outside = int(np.sum(np.any((both < lo - pad) | (both > hi + pad), axis=1)))
+    ax.text(0.01, 0.01, f"every ellipse whole; {outside} of {len(both)} particles outside the axes",
+            transform=ax.transAxes, fontsize=7, color="0.4")
     fig.tight_layout()
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -255,12 +272,15 @@ def figure_estimates(record: dict, config: DuffingConfig, component: int, path: 
     show_y = component == 0 or config.measure == "full"
     lo = [truth[:, component].min()]
     hi = [truth[:, component].max()]
-    for name in names:
+    for name in names:  # every band whole, from the first step (the widest) on
         k, m, s = _trace_arrays(record["filters"][name], component)
-        if k:
-            lo.append(np.percentile(m - s, 2))
-            hi.append(np.percentile(m + s, 98))
-    pad = 0.08 * (max(hi) - min(lo))
+        if k and np.all(np.isfinite(m + s)):
+            lo.append(np.min(m - s))
+            hi.append(np.max(m + s))
+    if show_y:
+        lo.append(np.min(np.asarray(record["measurements"])[:, component]))
+        hi.append(np.max(np.asarray(record["measurements"])[:, component]))
+    pad = 0.05 * (max(hi) - min(lo))
     ylim = (min(lo) - pad, max(hi) + pad)
     for ax, name in zip(axes[:, 0], names):
         tr = record["filters"][name]
@@ -299,12 +319,18 @@ def figure_estimates(record: dict, config: DuffingConfig, component: int, path: 
     plt.close(fig)
 
 
+#: Fewest trials for which :func:`figure_error_bands` draws a 5-95% band (below it, one line per trial:
+#: with 8 trials the 5% and 95% points are little more than the minimum and the maximum).
+BAND_MIN_TRIALS = 20
+
+
 def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -> None:
     """Across trials: the spread of each filter's error against its own reported +-3 sigma, per state and step.
 
-    Band: 5-95% of the error (estimate - truth) over trials; line: its median; dashed:
-    the median of the filter's reported +-3 sigma.  A consistent filter's band sits
-    inside its dashed lines.
+    Band: 5-95% of the error (estimate - truth) over trials (with fewer than
+    :data:`BAND_MIN_TRIALS` trials: each trial's error as a thin line); line: the
+    median; dashed: the median of the filter's reported +-3 sigma.  A consistent
+    filter's spread sits inside its dashed lines.
     """
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
@@ -324,6 +350,7 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
                 std3[n][i, :k] = 3 * np.sqrt(np.diagonal(np.asarray(tr["covs"]).reshape(k, 2, 2), axis1=1, axis2=2))
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 1.6 * len(names) + 1.0), sharex=True, sharey="col",
                              squeeze=False)
+    as_lines = len(records) < BAND_MIN_TRIALS
     for row, n in enumerate(names):
         for c in range(2):
             ax = axes[row, c]
@@ -333,7 +360,10 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
             with np.errstate(all="ignore"):
                 q5, q50, q95 = np.nanpercentile(e, [5, 50, 95], axis=0)
                 s = np.nanmedian(std3[n][:, :, c], axis=0)
-            ax.fill_between(t, q5, q95, color=_COLORS[n], alpha=0.3)
+            if as_lines:  # too few trials for a percentile band: each trial's error
+                ax.plot(t, e.T, color=_COLORS[n], lw=0.6, alpha=0.5)
+            else:
+                ax.fill_between(t, q5, q95, color=_COLORS[n], alpha=0.3)
             ax.plot(t, q50, color=_COLORS[n], lw=1.2)
             ax.plot(t, s, "--", color="k", lw=0.8)
             ax.plot(t, -s, "--", color="k", lw=0.8)
@@ -347,9 +377,11 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
         axes[row, 1].set_ylabel("error x2")
     axes[-1, 0].set_xlabel("time (s)")
     axes[-1, 1].set_xlabel("time (s)")
-    _legend_outside(fig, ([Patch(color="0.4", alpha=0.3), Line2D([], [], color="0.4"),
-                           Line2D([], [], color="k", ls="--", lw=0.8)],
-                          ["5-95% of the error over trials", "median error", "median reported +-3 sigma"]))
+    spread = (Line2D([], [], color="0.4", lw=0.6, alpha=0.5) if as_lines else Patch(color="0.4", alpha=0.3))
+    spread_label = (f"each trial's error ({len(records)} trials; a 5-95% band needs {BAND_MIN_TRIALS})"
+                    if as_lines else f"5-95% of the error over the {len(records)} trials")
+    _legend_outside(fig, ([spread, Line2D([], [], color="0.4", lw=1.2), Line2D([], [], color="k", ls="--", lw=0.8)],
+                          [spread_label, "median error over trials", "median reported +-3 sigma"]))
     fig.suptitle(f"Error (estimate - truth) across {len(records)} trial(s) against each filter's own +-3 sigma",
                  fontsize=10)
     fig.tight_layout()
@@ -412,11 +444,13 @@ def figure_nees(records: list[dict], config: DuffingConfig, path: Path) -> None:
             ax.plot(t, anees[name], ".-", color=_COLORS[name], label=_LABELS[name])
         if group is off:
             ax.set_yscale("log")
-            ax.set_title("off the consistent scale (log y): overconfident filters", fontsize=9, loc="left")
+            ax.set_title(f"filters whose ANEES exceeds {OFF_SCALE:g}x the band's top at some step (log y-axis)",
+                         fontsize=9, loc="left")
         else:
             top = max([np.nanmax(anees[n]) for n in group] + [hi])
             ax.set_ylim(0, 1.1 * min(top, OFF_SCALE * hi))
-            ax.set_title("near consistency (linear y)", fontsize=9, loc="left")
+            ax.set_title(f"filters whose ANEES stays below {OFF_SCALE:g}x the band's top ({OFF_SCALE * hi:.2f}; "
+                         "linear y-axis)", fontsize=9, loc="left")
         ax.set_ylabel("ANEES")
     axes[-1, 0].set_xlabel("time (s)")
     handles, labels = [], []

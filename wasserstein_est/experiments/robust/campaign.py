@@ -89,7 +89,8 @@ def validate_record(config: RobustConfig, rec: dict) -> None:
 
 
 def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1, scheduler: str | None = None,
-                 resume: bool = False, force: bool = False, progress=None, notify=None) -> list[dict]:
+                 resume: bool = False, force: bool = False, continue_same: bool = False, progress=None,
+                 notify=None) -> list[dict]:
     """Run robust-experiment trials ``0 .. trials-1`` into the folder ``out``; their records, sorted by trial.
 
     Parameters
@@ -105,6 +106,8 @@ def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1
         Address of a running Dask scheduler, ``tcp://host:port``; overrides ``workers``.
     resume, force : bool
         Continue the campaign in ``out`` / discard it and start over.
+    continue_same : bool
+        Continue ``out`` if it holds a campaign of this configuration (see the engine).
     progress : callable, optional
         ``progress(done, total)``.
     notify : callable, optional
@@ -127,4 +130,5 @@ def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1
     if bad or not config.settings:
         raise CampaignError(f"settings must be a non-empty subset of {', '.join(known)}; got {', '.join(bad) or 'none'}")
     return _run_campaign(config, campaign_trial, trials, out, workers=workers, scheduler=scheduler, resume=resume,
-                         force=force, validate=validate_record, progress=progress, notify=notify)
+                         force=force, continue_same=continue_same, validate=validate_record, progress=progress,
+                         notify=notify)

@@ -320,9 +320,16 @@ def ordering_reproduced(summary: dict, setting: str = "large_tv") -> bool:
     return s["wkf"]["mean"] < s["kl"]["mean"] < s["kf"]["mean"]
 
 
+#: Filter code -> the name the console table, the README table and the figures show (one vocabulary).
+DISPLAY_NAMES = {"kf": "Kalman filter", "kl": "KL filter", "kl_filtered": "KL filter, filtered estimate",
+                 "wkf": "Wasserstein filter"}
+
+
 def report_table(summary: dict) -> str:
-    """A Markdown table of time-averaged errors in dB per setting and filter."""
-    lines = ["| setting | KF (dB) | KL (dB), c | KL filtered (dB), c | Wasserstein (dB), rho |", "|---|---|---|---|---|"]
+    """A Markdown table of time-averaged errors in dB per setting and filter (KL tolerance c, W2 radius rho)."""
+    names = DISPLAY_NAMES
+    lines = [f"| setting | {names['kf']} (dB) | {names['kl']} (dB), tolerance c | {names['kl_filtered']} (dB), c | "
+             f"{names['wkf']} (dB), radius rho |", "|---|---|---|---|---|"]
     for name, _, _ in SETTINGS:
         if name not in summary:
             continue

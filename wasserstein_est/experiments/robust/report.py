@@ -20,34 +20,42 @@ from pathlib import Path
 
 import numpy as np
 
-from .experiment import FILTERS, SETTINGS, RobustConfig, ordering_reproduced, report_table, summarize
+from .experiment import DISPLAY_NAMES, FILTERS, SETTINGS, RobustConfig, ordering_reproduced, report_table, summarize
 
 FIGURES = tuple(f"fig_{name}.png" for name, _, _ in SETTINGS)
-_LABELS = {"kf": "Kalman filter", "kl": "Kullback-Leibler filter", "wkf": "Wasserstein filter"}
+#: The filters the figures draw, in order (names from :data:`~.experiment.DISPLAY_NAMES`).
+PLOTTED = ("kf", "kl", "wkf")
 
 
 def figure_setting(summary: dict, name: str, path, smooth: int = 20) -> None:
-    """One panel of the paper's Fig. 4: error (dB) against time step, log axis, moving average over ``smooth``."""
+    r"""One panel of the paper's Fig. 4: error (dB) against time step, log axis, moving average over ``smooth``.
+
+    The legend sits below the axes (never over a curve); the perturbation's size is
+    :math:`c_\Delta` and the KL filter's tolerance :math:`c`, as in the module docstring of
+    :mod:`.experiment`.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.0, 3.6))
+    fig, ax = plt.subplots(figsize=(5.0, 4.2))
     kernel = np.ones(smooth) / smooth
-    for filt, label in _LABELS.items():
+    for filt in PLOTTED:
         curve = np.asarray(summary[name][filt]["curve_db"])
         sm = np.convolve(curve, kernel, mode="valid") if curve.size >= smooth else curve
         param = summary[name][filt]["param"]
-        extra = "" if param is None else (f", rho = {param:g}" if filt == "wkf" else f", c = {param:g}")
-        ax.semilogx(np.arange(1, sm.size + 1), sm, label=label + extra, lw=1.5)
+        extra = "" if param is None else (rf", radius $\rho$ = {param:g}" if filt == "wkf"
+                                          else f", tolerance c = {param:g}")
+        ax.semilogx(np.arange(1, sm.size + 1), sm, label=DISPLAY_NAMES[filt] + extra, lw=1.5)
     coeff, tv = next((c, t) for n, c, t in SETTINGS if n == name)
-    ax.set_title(f"{name}: c = {coeff}, {'time-varying' if tv else 'fixed'} ({summary['trials']} trials)")
-    ax.set_xlabel("time step")
+    ax.set_title(rf"{name}: perturbation $c_\Delta$ = {coeff}, {'time-varying' if tv else 'fixed'} "
+                 f"({summary['trials']} trials)", fontsize=10)
+    ax.set_xlabel(f"time step (error: {smooth}-step moving average)" if sm.size < curve.size else "time step")
     ax.set_ylabel("empirical error (dB)")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=8, frameon=False, ncol=1)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
