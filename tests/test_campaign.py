@@ -299,3 +299,20 @@ def test_ctrl_c_as_a_record_is_written_counts_that_record(tmp_path, monkeypatch,
         stop.set()
     lines = (tmp_path / "out" / engine.TRIALS_FILE).read_text().splitlines()
     assert info.value.done == len(lines) == 1
+
+
+def reporting_trial(config: Toy, trial: int) -> dict:
+    for _ in range(config.steps):
+        engine.report_work(0.5)
+    return toy_trial(config, trial)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_work_reported_inside_trials_reaches_the_work_callback(tmp_path, workers):
+    seen = []
+    recs = run_campaign(Toy(steps=3), reporting_trial, 4, tmp_path, workers=workers, validate=toy_validate,
+                        notify=lambda m: None, work=lambda t, u: seen.append((t, u)))
+    assert sorted(seen) == sorted([(t, 0.5) for t in range(4) for _ in range(3)])  # every report, by its trial
+    assert [r["values"] for r in recs] == [expected_values(Toy(steps=3), t) for t in range(4)]
+    engine.report_work(1.0)  # outside a campaign: nothing listens, nothing happens
+    assert len(seen) == 12

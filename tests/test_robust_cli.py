@@ -190,3 +190,33 @@ def test_ctrl_c_exits_130_and_keeps_only_complete_trials(tmp_path, workers):
     assert err.strip().splitlines() == [
         f"wasserstein-est robust: interrupted; {kept} complete trial(s) kept in {out / 'trials.jsonl'} "
         "(continue with --resume)"]
+
+
+def test_progress_per_setting_and_trial_with_a_time_estimate_in_a_log_file(tmp_path, capsys):
+    """Not a terminal: one whole line per finished setting (of any trial) and trial, with the time left."""
+    argv = ["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
+            "--settings", "small_fix,large_tv"]
+    for workers in ("1", "2"):  # in this process, and reported back from the worker processes
+        assert main([*argv, "--workers", workers, "--force"]) == 0
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if "settings done" in ln]
+        counts = [int(ln.split("settings done ")[1].split("/")[0]) for ln in lines]
+        assert counts == sorted(counts) and counts[0] == 0 and counts[-1] == 4 and set(counts) == {0, 1, 2, 3, 4}
+        assert all(ln.startswith(PROG + "settings done ") and "/4, trials done " in ln for ln in lines)
+        assert lines[-1] == f"{PROG}settings done 4/4, trials done 2/2"
+        assert any(" left" in ln for ln in lines[1:-1])  # a time estimate once something has run
+
+
+def test_progress_on_a_terminal_is_one_bar_of_settings_with_the_trials_and_an_eta(tmp_path, monkeypatch):
+    import io
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Terminal()
+    monkeypatch.setattr(sys, "stderr", err)
+    assert main(["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
+                 "--settings", "small_fix,large_tv", "--workers", "2"]) == 0
+    text = err.getvalue()
+    assert "settings done:" in text and "4/4" in text and "trials 2/2" in text and "s/setting" in text
+    assert "\n" not in text.replace("\r", "")  # a bar redrawn in place, no lines

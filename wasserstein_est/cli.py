@@ -151,35 +151,107 @@ def _mismatch_message(exc, resume: bool) -> str:
             "to continue it, choose another --out, or pass --force to discard it")
 
 
-def _run_campaign_command(prog: str, run_campaign, config, args, workers: int):
+class _CampaignProgress:
+    """Progress of a campaign in trials and, inside them, units (e.g. settings), with a time estimate.
+
+    On a terminal, a tqdm bar over the units (its ETA from the rate so far) with the
+    trials as postfix; in a log file, one whole line per change
+    (``settings 5/24, trials 1/6 done, about 3.2 min left``), never a bar sharing a line
+    with the table.  ``units_per_trial`` = 1 counts trials only.
+    """
+
+    def __init__(self, prog: str, trials: int, units_per_trial: int, unit: str, tty: bool):
+        import threading
+        import time
+
+        self.prog, self.trials, self.upt, self.unit, self.tty = prog, trials, units_per_trial, unit, tty
+        self.lock = threading.Lock()
+        self.clock = time.monotonic
+        self.partial: dict = {}  # trial -> units it reported
+        self.done_trials = 0
+        self.resumed = None  # trials found finished at the start
+        self.t0 = None
+        self.shown = None
+        self.bar = None
+
+    @property
+    def total(self) -> int:
+        return self.trials * self.upt
+
+    def units(self) -> int:
+        reported = sum(min(v, self.upt) for v in self.partial.values())
+        return int(max(self.resumed * self.upt + reported, self.done_trials * self.upt))
+
+    def trial_done(self, done: int, total: int) -> None:
+        """The engine's ``progress(done, total)``."""
+        with self.lock:
+            if self.resumed is None:
+                self.resumed, self.t0 = done, self.clock()
+                if self.tty:
+                    from tqdm import tqdm
+
+                    self.bar = tqdm(total=self.total, initial=done * self.upt, desc=f"{self.unit}s done",
+                                    unit=self.unit, file=sys.stderr, leave=False)
+            self.done_trials = done
+            self._show()
+
+    def work(self, trial: int, units: float) -> None:
+        """The engine's ``work(trial, units)`` (from a thread reading the workers' reports)."""
+        with self.lock:
+            self.partial[trial] = self.partial.get(trial, 0.0) + units
+            if self.resumed is not None:
+                self._show()
+
+    def _eta(self, n: int) -> str:
+        ran = n - self.resumed * self.upt
+        if ran <= 0 or n >= self.total:
+            return ""
+        left = (self.clock() - self.t0) / ran * (self.total - n)
+        return f", about {left / 60:.1f} min left" if left >= 90 else f", about {left:.0f} s left"
+
+    def _show(self) -> None:
+        n = self.units()
+        if self.bar is not None:
+            if n > self.bar.n:
+                self.bar.update(n - self.bar.n)
+            if self.upt > 1:
+                self.bar.set_postfix_str(f"trials {self.done_trials}/{self.trials}", refresh=True)
+            return
+        if (n, self.done_trials) == self.shown:
+            return
+        self.shown = (n, self.done_trials)
+        what = (f"trials done {self.done_trials}/{self.trials}" if self.upt == 1 else
+                f"{self.unit}s done {n}/{self.total}, trials done {self.done_trials}/{self.trials}")
+        print(f"{self.prog}: {what}{self._eta(n)}", file=sys.stderr, flush=True)
+
+    def write(self, message: str) -> None:
+        (self.bar.write if self.bar is not None else print)(message, file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *, units_per_trial: int = 1,
+                          unit: str = "trial"):
     """Run a campaign for a CLI command; ``(records, None)``, or ``(None, exit code)`` after its one-line message.
 
-    Progress: a bar on a terminal, one whole line per finished trial in a log file
-    (never a bar sharing a line with the table), nothing with ``--quiet``.  A
-    folder holding the same campaign is continued (a finished one runs nothing
-    and its summary is printed again); one holding another configuration is
-    refused with the differing options named.  A :class:`CampaignError` is one
-    line and exit 2; Ctrl-C is exit 130 with the complete trials kept.
+    Progress (:class:`_CampaignProgress`): a bar on a terminal, one whole line per
+    finished trial (or unit of ``units_per_trial``, e.g. a setting) in a log file,
+    with a time estimate; nothing with ``--quiet``.  A folder holding the same
+    campaign is continued (a finished one runs nothing and its summary is printed
+    again); one holding another configuration is refused with the differing
+    options named.  A :class:`CampaignError` is one line and exit 2; Ctrl-C is
+    exit 130 with the complete trials kept.
     """
     from .experiments.campaign import CampaignConfigMismatch, CampaignError, CampaignInterrupted
 
-    bar = None
-    progress = None
-    if not args.quiet and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=args.trials, desc="trials done", unit="trial", file=sys.stderr, leave=False)
-
-        def show(done, total):
-            bar.n = done
-            bar.refresh()
-    elif not args.quiet:
-
-        def show(done, total):
-            print(f"{prog}: trials done {done}/{total}", file=sys.stderr, flush=True)
+    shown = _CampaignProgress(prog, args.trials, units_per_trial, unit, sys.stderr.isatty())
+    bar = shown  # closed on every way out
 
     def notify(message):
-        (bar.write if bar is not None else print)(f"{prog}: {message}", file=sys.stderr)
+        shown.write(f"{prog}: {message}")
 
     started = []
 
@@ -191,12 +263,15 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int):
                 notify(f"{args.out} holds this campaign (the same options): {done} of {total} trial(s) done; "
                        + (f"running the {rest} missing" if rest else "nothing to run, its summary follows"))
         if not args.quiet:
-            show(done, total)
+            shown.trial_done(done, total)
+
+    work = None if args.quiet or units_per_trial == 1 else shown.work
+    extra = {} if work is None else {"work": work}
 
     try:
         records = run_campaign(config, args.out, trials=args.trials, workers=workers, scheduler=args.scheduler,
                                resume=args.resume, force=args.force, continue_same=True, progress=progress,
-                               notify=notify)
+                               notify=notify, **extra)
     except CampaignConfigMismatch as exc:
         if bar is not None:
             bar.close()
@@ -252,7 +327,7 @@ def _cmd_duffing(args) -> int:
     print(format_summary(summary))
     if args.trials < README_TRIALS:
         print(f"(this is {args.trials} trial(s); the README's campaign is {README_TRIALS}: "
-              f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS} --force)")
+              f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
     print(f"results in {args.out}: config.json, trials.jsonl, metrics.csv, summary.json, README.md, "
           f"{', '.join(FIGURES)}")
     return 0
@@ -296,7 +371,8 @@ def _cmd_robust(args) -> int:
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, args.workers)
+    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, args.workers,
+                                        units_per_trial=len(config.settings), unit="setting")
     if records is None:
         return rc
     elapsed = time.perf_counter() - t0
@@ -317,7 +393,8 @@ def _add_campaign_options(parser: argparse.ArgumentParser, *, seed: int) -> None
     parser.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://host:port")
     parser.add_argument("--seed", type=int, default=seed, help=f"campaign seed (default {seed})")
     parser.add_argument("--resume", action="store_true",
-                        help="continue the campaign in --out: its valid trials are kept, the rest run")
+                        help="continue the campaign in --out: its valid trials are kept, the rest run (a rerun "
+                        "with the same options does this by itself; a finished campaign then reprints its summary)")
     parser.add_argument("--force", action="store_true",
                         help="discard the campaign in --out (its config.json and trials) and start over")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -410,8 +487,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce Shafieezadeh-Abadeh et al.'s Kalman-filter experiment (small/large, fixed/time-varying "
         "perturbation of Sayed's system) on the campaign engine. Writes config.json, trials.jsonl, summary.json, "
         "curves.csv, README.md and fig_<setting>.png to --out. The default (6 trials, T = 1000, rho 0.15, the "
-        "paper's 11-point c grid) takes about a minute with 2 workers; the paper's count is --trials 500 "
-        "(with --rhos 0.1,0.11,...,0.2 its rho grid).",
+        "paper's 11-point c grid) took 235 s with 2 workers on a 2-core machine (about 80 s per trial and "
+        "worker, 20 s per setting; longer on a loaded machine): progress is shown per setting and trial, with "
+        "the time left. The paper's count is --trials 500 (with --rhos 0.1 0.11 ... 0.2 its rho grid). "
+        "Rerunning a command continues its campaign in --out.",
     )
     rob.add_argument("--out", default="results/robust", help="results folder (default: results/robust)")
     rob.add_argument("--trials", type=int, default=6, help="independent Monte Carlo trials (default 6; the paper: 500)")

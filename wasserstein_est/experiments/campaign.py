@@ -46,11 +46,13 @@ Interface
 ---------
 ``run_campaign(config, trial_fn, n_trials, out, *, workers=1, scheduler=None,
 resume=False, force=False, continue_same=False, validate=None, progress=None,
-notify=None)``
+notify=None, work=None)``
 returns the records sorted by trial.  ``progress(done, total)`` is called at the
 start and after each trial; ``notify(message)`` receives one-line reports
 (rejected records, a stale lock taken over); without it they are issued as
-:class:`CampaignWarning`.  The library never prints.
+:class:`CampaignWarning`; ``work(trial, units)`` receives what a running trial
+reports with :func:`report_work` (progress inside a long trial).  The library
+never prints.
 """
 
 from __future__ import annotations
@@ -497,8 +499,41 @@ def _parent_watchdog(parent: int) -> None:
             os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _worker_init(parent: int) -> None:
+# --------------------------------------------------------------------------- progress inside a trial
+
+#: In this process: where :func:`report_work` sends its units (None: nobody listens), and the trial running.
+_WORK_SINK: Callable | None = None
+_CURRENT_TRIAL: int | None = None
+
+
+def report_work(units: float = 1.0) -> None:
+    """Called from inside a trial function: ``units`` more of the current trial's work are done.
+
+    The engine forwards it to the ``work(trial, units)`` callback of
+    :func:`run_campaign` in the main process (serial runs and local workers; on
+    a Dask scheduler it is a no-op), so that a long trial shows progress before
+    it finishes.  Outside a campaign it does nothing.
+
+    Parameters
+    ----------
+    units : float
+        Amount of work done since the last report, in the caller's units (e.g. one setting).
+    """
+    if _WORK_SINK is not None and _CURRENT_TRIAL is not None:
+        _WORK_SINK(_CURRENT_TRIAL, float(units))
+
+
+def _drain(queue, work: Callable) -> None:
+    """Parent thread: forward the workers' (trial, units) reports to ``work`` until the None sentinel."""
+    while (item := queue.get()) is not None:
+        work(*item)
+
+
+def _worker_init(parent: int, queue=None) -> None:
     """Worker process setup: die with the parent, ignore Ctrl-C (the parent handles it), one BLAS thread."""
+    global _WORK_SINK
+    if queue is not None:
+        _WORK_SINK = lambda trial, units: queue.put((trial, units))  # noqa: E731
     if USE_PDEATHSIG:
         try:
             libc = ctypes.CDLL(None, use_errno=True)
@@ -517,8 +552,13 @@ def _worker_init(parent: int) -> None:
 
 
 def _run_guarded(trial_fn, config, trial: int) -> dict:
-    with InterruptGuard():
-        rec = trial_fn(config, trial)
+    global _CURRENT_TRIAL
+    _CURRENT_TRIAL = trial
+    try:
+        with InterruptGuard():
+            rec = trial_fn(config, trial)
+    finally:
+        _CURRENT_TRIAL = None
     return rec
 
 
@@ -617,6 +657,7 @@ def run_campaign(
     validate: Callable | None = None,
     progress: Callable | None = None,
     notify: Callable | None = None,
+    work: Callable | None = None,
 ) -> list[dict]:
     """Run trials ``0 .. n_trials - 1`` of ``trial_fn`` and return their records, sorted by trial.
 
@@ -652,6 +693,9 @@ def run_campaign(
         ``progress(done, total)``, at the start and after each finished trial.
     notify : callable, optional
         ``notify(message)`` for one-line reports; default: a :class:`CampaignWarning`.
+    work : callable, optional
+        ``work(trial, units)``, in this process, for each :func:`report_work` call of a
+        running trial (serial and local workers; not on Dask): progress inside long trials.
 
     Returns
     -------
@@ -704,9 +748,9 @@ def run_campaign(
                 if client is not None:
                     _run_dask(client, trial_fn, config, todo, finish)
                 elif workers == 1:
-                    _run_serial(trial_fn, config, todo, finish)
+                    _run_serial(trial_fn, config, todo, finish, work)
                 else:
-                    _run_processes(trial_fn, config, todo, workers, finish)
+                    _run_processes(trial_fn, config, todo, workers, finish, work)
             except KeyboardInterrupt:
                 raise CampaignInterrupted(len(done), trials_path) from None
             return [done[t] for t in sorted(done)]
@@ -717,17 +761,30 @@ def run_campaign(
             client.close()
 
 
-def _run_serial(trial_fn, config, todo, finish) -> None:
+def _run_serial(trial_fn, config, todo, finish, work=None) -> None:
+    global _WORK_SINK
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
-        for t in todo:
-            finish(_run_guarded(trial_fn, config, t), t)
+    _WORK_SINK = work
+    try:
+        with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
+            for t in todo:
+                finish(_run_guarded(trial_fn, config, t), t)
+    finally:
+        _WORK_SINK = None
 
 
-def _run_processes(trial_fn, config, todo, workers, finish) -> None:
+def _run_processes(trial_fn, config, todo, workers, finish, work=None) -> None:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context()
+    queue = ctx.SimpleQueue() if work is not None else None
+    drain = None
+    if queue is not None:
+        drain = threading.Thread(target=_drain, args=(queue, work), daemon=True, name="campaign-work")
+        drain.start()
     pool = ProcessPoolExecutor(max_workers=min(workers, max(len(todo), 1)), initializer=_worker_init,
-                               initargs=(os.getpid(),))
+                               initargs=(os.getpid(), queue), mp_context=ctx)
     ok = False
     try:
         futures = {pool.submit(_run_guarded, trial_fn, config, t): t for t in todo}
@@ -747,6 +804,9 @@ def _run_processes(trial_fn, config, todo, workers, finish) -> None:
             for p in procs:
                 p.join(5)
         pool.shutdown(wait=True)
+        if drain is not None:
+            queue.put(None)
+            drain.join(5)
 
 
 def _run_dask(client, trial_fn, config, todo, finish) -> None:

@@ -377,7 +377,7 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
         axes[row, 1].set_ylabel("error x2")
     axes[-1, 0].set_xlabel("time (s)")
     axes[-1, 1].set_xlabel("time (s)")
-    spread = (Line2D([], [], color="0.4", lw=0.6, alpha=0.5) if as_lines else Patch(color="0.4", alpha=0.3))
+    spread = (Line2D([], [], color="0.4", lw=1.0) if as_lines else Patch(color="0.4", alpha=0.3))
     spread_label = (f"each trial's error ({len(records)} trials; a 5-95% band needs {BAND_MIN_TRIALS})"
                     if as_lines else f"5-95% of the error over the {len(records)} trials")
     _legend_outside(fig, ([spread, Line2D([], [], color="0.4", lw=1.2), Line2D([], [], color="k", ls="--", lw=0.8)],
@@ -449,7 +449,7 @@ def figure_nees(records: list[dict], config: DuffingConfig, path: Path) -> None:
         else:
             top = max([np.nanmax(anees[n]) for n in group] + [hi])
             ax.set_ylim(0, 1.1 * min(top, OFF_SCALE * hi))
-            ax.set_title(f"filters whose ANEES stays below {OFF_SCALE:g}x the band's top ({OFF_SCALE * hi:.2f}; "
+            ax.set_title(f"filters whose ANEES stays below {OFF_SCALE:g}x the band's top ({OFF_SCALE * hi:.3g}; "
                          "linear y-axis)", fontsize=9, loc="left")
         ax.set_ylabel("ANEES")
     axes[-1, 0].set_xlabel("time (s)")

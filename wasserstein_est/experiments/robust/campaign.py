@@ -16,7 +16,7 @@ JSON, and the paper's 500 trials with both 11-point grids about 0.8 GB.
 
 from __future__ import annotations
 
-from ..campaign import CampaignError, CampaignInterrupted, read_trials, run_campaign as _run_campaign
+from ..campaign import CampaignError, CampaignInterrupted, read_trials, report_work, run_campaign as _run_campaign
 from .experiment import SETTINGS, RobustConfig, trial
 
 __all__ = ["CampaignError", "CampaignInterrupted", "SIGNIFICANT", "campaign_trial", "read_trials", "run_campaign",
@@ -33,6 +33,9 @@ def _round(values: list) -> list:
 def campaign_trial(config: RobustConfig, t: int) -> dict:
     """:func:`~.experiment.trial` with the errors rounded to :data:`SIGNIFICANT` digits (JSON-ready).
 
+    Reports one unit of work per finished setting to the campaign engine
+    (:func:`~wasserstein_est.experiments.campaign.report_work`).
+
     Parameters
     ----------
     config : RobustConfig
@@ -45,7 +48,7 @@ def campaign_trial(config: RobustConfig, t: int) -> dict:
         ``{"trial_id", "errors": {setting: {"kf": [T], "wkf": {rho: [T]}, "kl": {c: [T]},
         "kl_filtered": {c: [T]}}}, "wkf_info": {...}}``.
     """
-    rec = trial(config, t)
+    rec = trial(config, t, on_setting=lambda _name: report_work(1))  # one unit of progress per setting
     for per in rec["errors"].values():
         per["kf"] = _round(per["kf"])
         for filt in ("wkf", "kl", "kl_filtered"):
@@ -90,7 +93,7 @@ def validate_record(config: RobustConfig, rec: dict) -> None:
 
 def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1, scheduler: str | None = None,
                  resume: bool = False, force: bool = False, continue_same: bool = False, progress=None,
-                 notify=None) -> list[dict]:
+                 notify=None, work=None) -> list[dict]:
     """Run robust-experiment trials ``0 .. trials-1`` into the folder ``out``; their records, sorted by trial.
 
     Parameters
@@ -112,6 +115,8 @@ def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1
         ``progress(done, total)``.
     notify : callable, optional
         ``notify(message)`` for one-line reports.
+    work : callable, optional
+        ``work(trial, 1)`` after each finished setting of a running trial (not on Dask).
 
     Returns
     -------
@@ -131,4 +136,4 @@ def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1
         raise CampaignError(f"settings must be a non-empty subset of {', '.join(known)}; got {', '.join(bad) or 'none'}")
     return _run_campaign(config, campaign_trial, trials, out, workers=workers, scheduler=scheduler, resume=resume,
                          force=force, continue_same=continue_same, validate=validate_record, progress=progress,
-                         notify=notify)
+                         notify=notify, work=work)

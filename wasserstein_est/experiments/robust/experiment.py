@@ -227,9 +227,11 @@ def run_wkf_batch(ys: np.ndarray, rho, tol: float) -> tuple[np.ndarray, np.ndarr
     return out, iters, unconverged
 
 
-def trials_block(config: RobustConfig, trial_ids) -> list[dict]:
+def trials_block(config: RobustConfig, trial_ids, on_setting=None) -> list[dict]:
     """:func:`trial` for several trials at once (the filters run in lockstep); the same records, each
     seed-deterministic by its own trial id and independent of which block it runs in.
+
+    ``on_setting(name)``, if given, is called after each setting (progress of a long trial).
     """
     from threadpoolctl import threadpool_limits
 
@@ -267,11 +269,15 @@ def trials_block(config: RobustConfig, trial_ids) -> list[dict]:
                     repr(r): {"fw_iterations": int(iters[j, b]), "fw_max_iter_steps": int(unconv[j, b])}
                     for j, r in enumerate(rhos)
                 }
+            if on_setting is not None:
+                on_setting(name)
     return records
 
 
-def trial(config: RobustConfig, trial_id: int) -> dict:
+def trial(config: RobustConfig, trial_id: int, on_setting=None) -> dict:
     """One trial: every setting, filter and grid value on its own simulated trajectory (seed-deterministic).
+
+    ``on_setting(name)``, if given, is called after each setting.
 
     Returns
     -------
@@ -279,7 +285,7 @@ def trial(config: RobustConfig, trial_id: int) -> dict:
         ``{"trial_id", "errors": {setting: {"kf": [T], "wkf": {rho: [T]}, "kl": {c: [T]},
         "kl_filtered": {c: [T]}}}, "wkf_info": {setting: {rho: {"fw_iterations"}}}}`` (JSON-ready).
     """
-    return trials_block(config, [trial_id])[0]
+    return trials_block(config, [trial_id], on_setting)[0]
 
 
 def _db(a):
