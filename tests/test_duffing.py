@@ -225,7 +225,8 @@ def test_cli_duffing_writes_the_results_folder(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["filters"]) == {"gsf", "ngsf", "ngsf_tr", "pf", "ukf"}
     assert summary["trials"] == 2
-    assert "ANEES 95% band" in text and "ngsf_tr" in text
+    assert "ANEES 95% band" in text and "nGSF, trust region" in text  # the figures' names (one vocabulary)
+    assert "ngsf_tr" not in text.split("(this is")[0]
     # the metrics' RMSE is recomputed independently from the raw trial records
     recs = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     errs = [np.asarray(r["filters"]["ukf"]["means"])[:, 0] - np.asarray(r["truth"])[1:, 0] for r in recs]
@@ -238,7 +239,7 @@ def test_cli_duffing_writes_the_results_folder(tmp_path, capsys):
     lo, hi = summary["anees_band_95"]
     percent = 100 * np.mean((nees.mean(axis=0) >= lo) & (nees.mean(axis=0) <= hi))
     assert summary["filters"]["ukf"]["anees_percent_steps_in_band"] == pytest.approx(percent)
-    ukf_line = next(line for line in text.splitlines() if line.startswith("ukf "))
+    ukf_line = next(line for line in text.splitlines() if line.startswith("UKF "))
     assert f"{percent:.0f}%" in ukf_line.split()
     assert summary["package_version"] == wasserstein_est.__version__
     readme = (out / "README.md").read_text()

@@ -251,3 +251,17 @@ def test_at_the_sensor_position_the_model_refuses_to_linearize():
     meas = we.BearingRange2D(np.eye(2), 2, sensor_position=(1.0, 2.0))
     with pytest.raises(ValueError, match="not finite"):
         meas.evaluate([[1.0, 2.0]])
+
+
+def test_the_gaussian_sum_filter_follows_the_crossing_with_a_ready_sensor():
+    ours = we.BearingRange2D(np.diag([1e-4, 0.25]), 4, mapping=(0, 2))
+    _, F, Q = _cv(2)
+    truth = _crossing_track(2)
+    ys = _measure(ours, truth, np.random.default_rng(10))
+    m = truth[0] + [1.0, 0.1, 1.0, 0.1]
+    prior = we.GaussianMixture([0.5, 0.5], [m + [2.0, 0, 0, 0], m - [2.0, 0, 0, 0]], np.stack([np.diag([4.0, 0.25] * 2)] * 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", we.AngleWarning)
+        run = we.run_filter(prior, we.LinearDynamics(F, Q), ours, ys, update="gsf")
+    rmse = np.sqrt(np.mean(np.sum((run.means[:, 0::2] - truth[:, 0::2]) ** 2, axis=1)))
+    assert rmse < 1.5, rmse

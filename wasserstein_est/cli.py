@@ -434,7 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
         "duffing",
         help="the paper's Duffing experiment: GSF, nGSF, nGSF with trust region, particle filter, UKF",
         description="Reproduce the paper's Section IV example end to end and evaluate every filter against the "
-        "truth. Writes config.json, trials.jsonl, metrics.csv, summary.json and PNG figures to --out.",
+        "truth. Writes config.json, trials.jsonl, metrics.csv, summary.json and PNG figures to --out. Rerunning "
+        "the same command continues its campaign (a finished one reprints its summary, no trial is rerun); other "
+        "options into a non-empty --out are refused, naming the options that differ.",
     )
     duf.add_argument("--out", default="results/duffing", help="results folder (default: results/duffing)")
     duf.add_argument("--steps", type=_positive_int, default=d.steps, help=f"measurement updates (default {d.steps}: 10 s)")
