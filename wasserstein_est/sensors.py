@@ -17,22 +17,24 @@ position :math:`p = (x_{m_0}, x_{m_1}[, x_{m_2}])` picked from the state by
 
 and the outputs, in Stone Soup's order:
 
-============================  ========================  ==================================
-model                         outputs                   Stone Soup
-============================  ========================  ==================================
-:class:`BearingRange2D`       :math:`(\phi, \rho)`      ``CartesianToBearingRange``
-:class:`BearingRange3D`       :math:`(\theta, \phi, \rho)`  ``CartesianToElevationBearingRange``
-:class:`BearingOnly2D`        :math:`(\phi)`            ``Cartesian2DToBearing``
-:class:`BearingOnly3D`        :math:`(\theta, \phi)`    ``CartesianToElevationBearing``
-:class:`RangeOnly`            :math:`(\rho)`            the range of ``CartesianToBearingRange``
-============================  ========================  ==================================
+=======================  ============================  ========================================
+model                    outputs                       Stone Soup
+=======================  ============================  ========================================
+:class:`BearingRange2D`  :math:`(\phi, \rho)`          ``CartesianToBearingRange``
+:class:`BearingRange3D`  :math:`(\theta, \phi, \rho)`  ``CartesianToElevationBearingRange``
+:class:`BearingOnly2D`   :math:`(\phi)`                ``Cartesian2DToBearing``
+:class:`BearingOnly3D`   :math:`(\theta, \phi)`        ``CartesianToElevationBearing``
+:class:`RangeOnly`       :math:`(\rho)`                the range of ``CartesianToBearingRange``
+=======================  ============================  ========================================
 
 The elevation is written with ``atan2`` (Stone Soup: :math:`\arcsin(\Delta_z / \rho)`,
 the same value, better conditioned near the poles).  The Jacobians are exact:
 CasADi differentiates these expressions (a hand-written ``jacobian=`` would make
 :meth:`~wasserstein_est.nonlinear.NonlinearMeasurement.evaluate` loop in Python);
 the tests compare them with the closed forms (to 1e-12) and with Stone Soup's
-finite-difference Jacobians (to their accuracy, about 1e-7).  At the sensor position
+finite-difference Jacobians (to 1e-5 relative, the accuracy of forward differences);
+an EKF track across :math:`\pm 180^\circ` equals Stone Soup's ``ExtendedKalmanUpdater``
+to about 1e-6 m (the finite differences again).  At the sensor position
 (:math:`\Delta = 0`) the bearing and range have no derivative and evaluating
 there raises ``ValueError``.  A sensor rotation (Stone Soup's ``rotation_offset``)
 is not modelled: subtract a heading from the bearing yourself.

@@ -364,7 +364,7 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
                 ax.plot(t, e.T, color=_COLORS[n], lw=0.6, alpha=0.5)
             else:
                 ax.fill_between(t, q5, q95, color=_COLORS[n], alpha=0.3)
-            ax.plot(t, q50, color=_COLORS[n], lw=1.2)
+            ax.plot(t, q50, color=_COLORS[n], lw=2.0)
             ax.plot(t, s, "--", color="k", lw=0.8)
             ax.plot(t, -s, "--", color="k", lw=0.8)
             ax.axhline(0, color="0.6", lw=0.5)
@@ -377,10 +377,10 @@ def figure_error_bands(records: list[dict], config: DuffingConfig, path: Path) -
         axes[row, 1].set_ylabel("error x2")
     axes[-1, 0].set_xlabel("time (s)")
     axes[-1, 1].set_xlabel("time (s)")
-    spread = (Line2D([], [], color="0.4", lw=1.0) if as_lines else Patch(color="0.4", alpha=0.3))
+    spread = (Line2D([], [], color="0.55", lw=0.7) if as_lines else Patch(color="0.4", alpha=0.3))
     spread_label = (f"each trial's error ({len(records)} trials; a 5-95% band needs {BAND_MIN_TRIALS})"
                     if as_lines else f"5-95% of the error over the {len(records)} trials")
-    _legend_outside(fig, ([spread, Line2D([], [], color="0.4", lw=1.2), Line2D([], [], color="k", ls="--", lw=0.8)],
+    _legend_outside(fig, ([spread, Line2D([], [], color="0.2", lw=2.0), Line2D([], [], color="k", ls="--", lw=0.8)],
                           [spread_label, "median error over trials", "median reported +-3 sigma"]))
     fig.suptitle(f"Error (estimate - truth) across {len(records)} trial(s) against each filter's own +-3 sigma",
                  fontsize=10)
