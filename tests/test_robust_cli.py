@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -218,5 +219,7 @@ def test_progress_on_a_terminal_is_one_bar_of_settings_with_the_trials_and_an_et
     assert main(["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
                  "--settings", "small_fix,large_tv", "--workers", "2"]) == 0
     text = err.getvalue()
-    assert "settings done:" in text and "4/4" in text and "trials 2/2" in text and "s/setting" in text
+    assert "settings done:" in text and "4/4" in text and "trials 2/2" in text
+    assert "s/setting" in text or "setting/s" in text  # tqdm's rate, either way round
+    assert re.search(r"\| [1-4]/4 \[\d\d:\d\d<\d\d:\d\d", text)  # elapsed<remaining: the time estimate
     assert "\n" not in text.replace("\r", "")  # a bar redrawn in place, no lines
