@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -82,14 +83,20 @@ def test_records_are_the_trial_function_rounded_and_the_kf_is_recomputed(tmp_pat
 def test_resume_extends_the_campaign_and_keeps_the_finished_trials(tmp_path, capsys):
     assert robust(tmp_path, "--trials", "1", "--settings", "small_tv") == 0
     first = (tmp_path / "trials.jsonl").read_bytes()
-    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv") == 2
-    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it is not empty")
-    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume") == 0
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv") == 0  # the same options: continued
     lines = (tmp_path / "trials.jsonl").read_bytes()
     assert lines.startswith(first) and len(lines.splitlines()) == 2
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume") == 0  # --resume: the same
+    assert (tmp_path / "trials.jsonl").read_bytes() == lines
     capsys.readouterr()
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--seed", "5") == 2
+    assert one_error_line(capsys).startswith(f"refusing to overwrite {tmp_path}: it holds a campaign run with other "
+                                             "options, --seed 2018 (saved) vs 5 (given); ")
     assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--resume", "--seed", "5") == 2
-    assert "its configuration differs in seed" in one_error_line(capsys)
+    assert one_error_line(capsys).startswith(f"cannot resume {tmp_path}: it holds a campaign run with other options, "
+                                             "--seed 2018 (saved) vs 5 (given)")
+    assert robust(tmp_path, "--trials", "2", "--settings", "small_tv", "--rhos", "0.1", "0.3") == 2
+    assert "--rhos 0.1,0.2 (saved) vs 0.1,0.3 (given)" in one_error_line(capsys)
     assert robust(tmp_path, "--trials", "1", "--settings", "small_tv", "--force", "--seed", "5") == 0
     assert len((tmp_path / "trials.jsonl").read_bytes().splitlines()) == 1
 
@@ -129,11 +136,20 @@ def test_a_file_as_results_folder_is_a_one_line_error(tmp_path, capsys):
     assert "f" in one_error_line(capsys)
 
 
+@pytest.mark.parametrize("argv", [["0.1", "0.15", "0.2"], ["0.1,0.15,0.2"], ["0.1,0.15", "0.2"], ["0.1,", "0.15", "0.2"]])
+def test_rhos_and_cs_take_spaces_or_commas(argv):
+    from wasserstein_est.cli import build_parser
+
+    args = build_parser().parse_args(["robust", "--rhos", *argv, "--cs", *argv])
+    assert args.rhos == args.cs == (0.1, 0.15, 0.2)
+    assert build_parser().parse_args(["robust"]).rhos == RobustConfig().rhos  # the default unchanged
+
+
 def test_bad_float_list_is_an_argparse_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         robust(tmp_path, "--rhos", "0.1,x")
     assert exc.value.code == 2
-    assert "--rhos must be comma-separated numbers like 0.1,0.15; got '0.1,x'" in capsys.readouterr().err
+    assert "--rhos must be numbers like 0.1 0.15 or 0.1,0.15; got '0.1,x'" in capsys.readouterr().err
 
 
 def test_validate_record_names_what_is_wrong():
@@ -175,3 +191,35 @@ def test_ctrl_c_exits_130_and_keeps_only_complete_trials(tmp_path, workers):
     assert err.strip().splitlines() == [
         f"wasserstein-est robust: interrupted; {kept} complete trial(s) kept in {out / 'trials.jsonl'} "
         "(continue with --resume)"]
+
+
+def test_progress_per_setting_and_trial_with_a_time_estimate_in_a_log_file(tmp_path, capsys):
+    """Not a terminal: one whole line per finished setting (of any trial) and trial, with the time left."""
+    argv = ["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
+            "--settings", "small_fix,large_tv"]
+    for workers in ("1", "2"):  # in this process, and reported back from the worker processes
+        assert main([*argv, "--workers", workers, "--force"]) == 0
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if "settings done" in ln]
+        counts = [int(ln.split("settings done ")[1].split("/")[0]) for ln in lines]
+        assert counts == sorted(counts) and counts[0] == 0 and counts[-1] == 4 and set(counts) == {0, 1, 2, 3, 4}
+        assert all(ln.startswith(PROG + "settings done ") and "/4, trials done " in ln for ln in lines)
+        assert lines[-1] == f"{PROG}settings done 4/4, trials done 2/2"
+        assert any(" left" in ln for ln in lines[1:-1])  # a time estimate once something has run
+
+
+def test_progress_on_a_terminal_is_one_bar_of_settings_with_the_trials_and_an_eta(tmp_path, monkeypatch):
+    import io
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Terminal()
+    monkeypatch.setattr(sys, "stderr", err)
+    assert main(["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
+                 "--settings", "small_fix,large_tv", "--workers", "2"]) == 0
+    text = err.getvalue()
+    assert "settings done:" in text and "4/4" in text and "trials 2/2" in text
+    assert "s/setting" in text or "setting/s" in text  # tqdm's rate, either way round
+    assert re.search(r"\| [1-4]/4 \[\d\d:\d\d<\d\d:\d\d", text)  # elapsed<remaining: the time estimate
+    assert "\n" not in text.replace("\r", "")  # a bar redrawn in place, no lines

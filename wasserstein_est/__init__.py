@@ -23,6 +23,8 @@ Public names by theme
 ---------------------
 Types
     Gaussian, GaussianMixture, LinearMeasurement, NonlinearMeasurement
+Ready sensors (angles declared; Stone Soup's conventions)
+    BearingRange2D, BearingRange3D, BearingOnly2D, BearingOnly3D, RangeOnly
 Closed-form updates
     kalman_update, kalman_step, kalman_gain, gain_update, kalman_update_batch,
     gsf_update, gsf_step, gsf_update_batch, mixture_noise_update,
@@ -55,7 +57,8 @@ Ensembles and optimal-transport ensemble filters
 Problem suite
     Problem, load_problem, load_suite
 Errors and warnings
-    SolverFailedError, NGSFFallbackWarning, W2MapFallbackWarning, ProblemFileError, RepairWarning
+    SolverFailedError, NGSFFallbackWarning, W2MapFallbackWarning, ProblemFileError, RepairWarning,
+    AngleWarning
 """
 
 from importlib import import_module as _import_module
@@ -69,6 +72,12 @@ _LAZY = {
     "GaussianMixture": ".types.gaussian",
     "LinearMeasurement": ".models.measurement",
     "NonlinearMeasurement": ".models.nonlinear",
+    # ready sensors (bearing / range / elevation, Stone Soup's conventions)
+    "BearingRange2D": ".models.sensors",
+    "BearingRange3D": ".models.sensors",
+    "BearingOnly2D": ".models.sensors",
+    "BearingOnly3D": ".models.sensors",
+    "RangeOnly": ".models.sensors",
     # closed-form updates
     "KalmanStep": ".updates.kalman",
     "gain_update": ".updates.kalman",
@@ -161,6 +170,7 @@ _LAZY = {
     "W2MapFallbackWarning": ".errors",
     "ProblemFileError": ".errors",
     "RepairWarning": ".errors",
+    "AngleWarning": ".errors",
 }
 
 __all__ = sorted(_LAZY)

@@ -9,8 +9,11 @@ to ``trials.jsonl`` in the results folder (one JSON line, flushed and fsynced).
 What is guaranteed
 ------------------
 - *Nothing finished is overwritten or dropped.*  A non-empty folder is refused
-  unless ``resume`` (continue it) or ``force`` (discard it) is given; ``resume``
-  without a readable ``config.json`` is refused and leaves every file as it is.
+  unless ``resume`` (continue it) or ``force`` (discard it) is given, or
+  ``continue_same`` and it holds a campaign of the same configuration (then it
+  is continued; a different configuration is refused with the fields named,
+  :class:`CampaignConfigMismatch`); ``resume`` without a readable
+  ``config.json`` is refused and leaves every file as it is.
 - *Nothing foreign is mixed in.*  Every record carries the campaign's
   ``fingerprint`` (:func:`fingerprint`: a hash of the configuration, seed
   included).  On resume each line is validated: UTF-8 JSON object, ``trial`` an
@@ -54,11 +57,14 @@ not change any number.  Serial runs and worker processes use one BLAS thread
 Interface
 ---------
 ``run_campaign(config, trial_fn, n_trials, out, *, workers=1, scheduler=None,
-resume=False, force=False, validate=None, progress=None, notify=None)``
+resume=False, force=False, continue_same=False, validate=None, progress=None,
+notify=None, work=None)``
 returns the records sorted by trial.  ``progress(done, total)`` is called at the
 start and after each trial; ``notify(message)`` receives one-line reports
 (rejected records, a stale lock taken over); without it they are issued as
-:class:`CampaignWarning`.  The library never prints.
+:class:`CampaignWarning`; ``work(trial, units)`` receives what a running trial
+reports with :func:`report_work` (progress inside a long trial).  The library
+never prints.
 """
 
 from __future__ import annotations
@@ -101,6 +107,18 @@ _ADDRESS = re.compile(r"^(?:(tcp|tls|ws|wss|inproc|ucx)://)?(\[[0-9a-fA-F:]+\]|[
 
 class CampaignError(ValueError):
     """A campaign cannot start or go on (bad options, folder or file problems, unreachable scheduler)."""
+
+
+class CampaignConfigMismatch(CampaignError):
+    """The results folder holds a campaign of another configuration.
+
+    ``differences`` maps each differing configuration field to ``(saved, given)``
+    (JSON values), so that a command line can name its own options.
+    """
+
+    def __init__(self, message: str, path: Path, differences: dict):
+        super().__init__(message)
+        self.path, self.differences = path, differences
 
 
 class CampaignWarning(UserWarning):
@@ -420,8 +438,53 @@ def _read_saved_config(out: Path) -> tuple[dict, int | None]:
         raise CampaignError(f"cannot resume {out}: cannot read {CONFIG_FILE}: {exc.strerror or exc}") from None
 
 
+def _differences(old: dict, new: dict) -> dict:
+    """Configuration fields whose saved and given values differ: field -> (saved, given)."""
+    return {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+
+
+def _check_trial_count(out: Path, n_trials: int, old_trials) -> None:
+    if isinstance(old_trials, int) and n_trials < old_trials:
+        raise CampaignError(
+            f"cannot continue {out} with {n_trials} trial(s): it is a campaign of {old_trials}; "
+            f"pass at least {old_trials} (--trials {old_trials})"
+        )
+
+
+def _same_campaign(out: Path, new: dict, n_trials: int) -> bool:
+    """Whether ``out`` holds a campaign of configuration ``new`` (for ``continue_same``).
+
+    False when its ``config.json`` is missing or unreadable (then the folder is
+    refused as any other non-empty folder).
+
+    Raises
+    ------
+    CampaignConfigMismatch
+        If it holds a campaign of another configuration (the fields named).
+    CampaignError
+        If it is a campaign of more trials than ``n_trials``.
+    """
+    if not (out / CONFIG_FILE).is_file():
+        return False
+    try:
+        old, old_trials = _read_saved_config(out)
+    except CampaignError:
+        return False
+    if not isinstance(old, dict):
+        return False
+    diff = _differences(old, new)
+    if diff:
+        raise CampaignConfigMismatch(
+            f"refusing to overwrite {out}: it holds a campaign of another configuration ("
+            + "; ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items())
+            + "); rerun with its configuration to continue it, choose another folder, or discard it with "
+            "--force (force=True from Python)", out, diff)
+    _check_trial_count(out, n_trials, old_trials)
+    return True
+
+
 def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, validate, fp: str, notify,
-             duplicates: dict):
+             duplicates: dict, continue_same: bool = False):
     trials_path = out / TRIALS_FILE
     for name in (TRIALS_FILE, CONFIG_FILE):
         p = out / name
@@ -429,6 +492,8 @@ def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, valida
             raise CampaignError(f"{p} is not a file; move it away to use this folder")
     existing = _campaign_files(out)
     new = config_dict(config)
+    if existing and not resume and not force:
+        resume = continue_same and _same_campaign(out, new, n_trials)
     if existing and not resume and not force:
         raise CampaignError(
             f"refusing to overwrite {out}: it is not empty ({', '.join(existing[:5])}"
@@ -438,17 +503,13 @@ def _prepare(config, out: Path, n_trials: int, resume: bool, force: bool, valida
     done: dict = {}
     if resume and existing:
         old, old_trials = _read_saved_config(out)
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        diff = _differences(old, new)
         if diff:
-            raise CampaignError(
+            raise CampaignConfigMismatch(
                 f"cannot resume {out}: its configuration differs in {', '.join(diff)} "
-                f"(saved {', '.join(f'{k}={old.get(k)!r}' for k in diff)})"
+                f"(saved {', '.join(f'{k}={old.get(k)!r}' for k in diff)})", out, diff
             )
-        if isinstance(old_trials, int) and n_trials < old_trials:
-            raise CampaignError(
-                f"cannot resume {out} with {n_trials} trial(s): it is a campaign of {old_trials}; "
-                f"pass at least {old_trials}"
-            )
+        _check_trial_count(out, n_trials, old_trials)
         scanned = scan_trials(trials_path, n_trials=n_trials, fp=fp, validate=validate, config=config)
         if scanned.rejected:
             _quarantine(out, scanned)
@@ -481,8 +542,41 @@ def _parent_watchdog(parent: int) -> None:
             os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _worker_init(parent: int) -> None:
+# --------------------------------------------------------------------------- progress inside a trial
+
+#: In this process: where :func:`report_work` sends its units (None: nobody listens), and the trial running.
+_WORK_SINK: Callable | None = None
+_CURRENT_TRIAL: int | None = None
+
+
+def report_work(units: float = 1.0) -> None:
+    """Called from inside a trial function: ``units`` more of the current trial's work are done.
+
+    The engine forwards it to the ``work(trial, units)`` callback of
+    :func:`run_campaign` in the main process (serial runs and local workers; on
+    a Dask scheduler it is a no-op), so that a long trial shows progress before
+    it finishes.  Outside a campaign it does nothing.
+
+    Parameters
+    ----------
+    units : float
+        Amount of work done since the last report, in the caller's units (e.g. one setting).
+    """
+    if _WORK_SINK is not None and _CURRENT_TRIAL is not None:
+        _WORK_SINK(_CURRENT_TRIAL, float(units))
+
+
+def _drain(queue, work: Callable) -> None:
+    """Parent thread: forward the workers' (trial, units) reports to ``work`` until the None sentinel."""
+    while (item := queue.get()) is not None:
+        work(*item)
+
+
+def _worker_init(parent: int, queue=None) -> None:
     """Worker process setup: die with the parent, ignore Ctrl-C (the parent handles it), one BLAS thread."""
+    global _WORK_SINK
+    if queue is not None:
+        _WORK_SINK = lambda trial, units: queue.put((trial, units))  # noqa: E731
     if USE_PDEATHSIG:
         try:
             libc = ctypes.CDLL(None, use_errno=True)
@@ -501,8 +595,13 @@ def _worker_init(parent: int) -> None:
 
 
 def _run_guarded(trial_fn, config, trial: int) -> dict:
-    with InterruptGuard():
-        rec = trial_fn(config, trial)
+    global _CURRENT_TRIAL
+    _CURRENT_TRIAL = trial
+    try:
+        with InterruptGuard():
+            rec = trial_fn(config, trial)
+    finally:
+        _CURRENT_TRIAL = None
     return rec
 
 
@@ -612,9 +711,11 @@ def run_campaign(
     scheduler: str | None = None,
     resume: bool = False,
     force: bool = False,
+    continue_same: bool = False,
     validate: Callable | None = None,
     progress: Callable | None = None,
     notify: Callable | None = None,
+    work: Callable | None = None,
 ) -> list[dict]:
     """Run trials ``0 .. n_trials - 1`` of ``trial_fn`` and return their records, sorted by trial.
 
@@ -638,12 +739,21 @@ def run_campaign(
         Continue the campaign in ``out``: validated records are kept, the rest rerun.
     force : bool
         Discard the campaign in ``out`` (its ``config.json`` and trials) and start over.
+    continue_same : bool
+        A folder that holds a campaign of this very configuration (the same
+        :func:`fingerprint`) is continued as with ``resume`` (a finished one
+        runs nothing); a folder holding another configuration raises
+        :class:`CampaignConfigMismatch`, any other non-empty folder the usual
+        refusal.  (The command line passes True: rerunning a command is safe.)
     validate : callable, optional
         ``validate(config, record)`` raising ValueError if a stored record is incomplete.
     progress : callable, optional
         ``progress(done, total)``, at the start and after each finished trial.
     notify : callable, optional
         ``notify(message)`` for one-line reports; default: a :class:`CampaignWarning`.
+    work : callable, optional
+        ``work(trial, units)``, in this process, for each :func:`report_work` call of a
+        running trial (serial and local workers; not on Dask): progress inside long trials.
 
     Returns
     -------
@@ -677,7 +787,7 @@ def run_campaign(
                     else "running but not holding the lock"
                 notify(f"took over a stale lock of {out} left by pid {lock.stale_pid} ({state})")
             duplicates: dict = {}
-            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify, duplicates)
+            done = _prepare(config, out, n_trials, resume, force, validate, fp, notify, duplicates, continue_same)
             todo = [t for t in range(n_trials) if t not in done]
             trials_path = out / TRIALS_FILE
             if progress is not None:
@@ -699,9 +809,9 @@ def run_campaign(
                 if client is not None:
                     _run_dask(client, trial_fn, config, todo, finish)
                 elif workers == 1:
-                    _run_serial(trial_fn, config, todo, finish)
+                    _run_serial(trial_fn, config, todo, finish, work)
                 else:
-                    _run_processes(trial_fn, config, todo, workers, finish)
+                    _run_processes(trial_fn, config, todo, workers, finish, work)
             except KeyboardInterrupt:
                 raise CampaignInterrupted(len(done), trials_path) from None
             return [done[t] for t in sorted(done)]
@@ -712,17 +822,30 @@ def run_campaign(
             client.close()
 
 
-def _run_serial(trial_fn, config, todo, finish) -> None:
+def _run_serial(trial_fn, config, todo, finish, work=None) -> None:
+    global _WORK_SINK
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
-        for t in todo:
-            finish(_run_guarded(trial_fn, config, t), t)
+    _WORK_SINK = work
+    try:
+        with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
+            for t in todo:
+                finish(_run_guarded(trial_fn, config, t), t)
+    finally:
+        _WORK_SINK = None
 
 
-def _run_processes(trial_fn, config, todo, workers, finish) -> None:
+def _run_processes(trial_fn, config, todo, workers, finish, work=None) -> None:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context()
+    queue = ctx.SimpleQueue() if work is not None else None
+    drain = None
+    if queue is not None:
+        drain = threading.Thread(target=_drain, args=(queue, work), daemon=True, name="campaign-work")
+        drain.start()
     pool = ProcessPoolExecutor(max_workers=min(workers, max(len(todo), 1)), initializer=_worker_init,
-                               initargs=(os.getpid(),))
+                               initargs=(os.getpid(), queue), mp_context=ctx)
     ok = False
     try:
         futures = {pool.submit(_run_guarded, trial_fn, config, t): t for t in todo}
@@ -742,6 +865,9 @@ def _run_processes(trial_fn, config, todo, workers, finish) -> None:
             for p in procs:
                 p.join(5)
         pool.shutdown(wait=True)
+        if drain is not None:
+            queue.put(None)
+            drain.join(5)
 
 
 def _run_dask(client, trial_fn, config, todo, finish) -> None:
