@@ -139,9 +139,8 @@ def test_trials_from_one_prior_compute_the_covariance_part_once(m, monkeypatch):
     from wasserstein_est import trials
 
     sizes = []
-    name = "_scalar_covariance_part" if m == 1 else "_covariance_part"
-    real = getattr(trials, name)
-    monkeypatch.setattr(trials, name, lambda covs, *a: sizes.append(covs.shape[0]) or real(covs, *a))
+    real = trials.covariance_part_batch
+    monkeypatch.setattr(trials, "covariance_part_batch", lambda covs, *a: sizes.append(covs.shape[0]) or real(covs, *a))
     rng = np.random.default_rng(20 + m)
     meas = we.LinearMeasurement(np.eye(m, 2) + 0.1, 0.3 * np.eye(m))
     B, T, M = 5, 12, 3
@@ -149,12 +148,12 @@ def test_trials_from_one_prior_compute_the_covariance_part_once(m, monkeypatch):
     ys[3, 6] = np.nan  # after step 6, trial 3's covariances differ from the others'
     gt = we.GaussianTrials.repeat(we.Gaussian([0.0, 1.0], np.eye(2)), B)
     run = we.run_filter_trials(gt, DYN, meas, ys)
-    assert sizes[:7] == [1] * 7 and sizes[7:] == [B] * (T - 7)
+    assert sizes[:7] == [1] * 7 and sizes[7:] == [2] * (T - 7)  # two groups: trial 3 and the others
     mix = we.GaussianMixture([0.2, 0.3, 0.5], rng.standard_normal((M, 2)), np.stack([np.eye(2), 2 * np.eye(2),
                                                                                       0.5 * np.eye(2)]))
     sizes.clear()
     mrun = we.run_filter_trials(we.MixtureTrials.repeat(mix, B), DYN, meas, ys)
-    assert sizes[:7] == [M] * 7 and sizes[7:] == [B * M] * (T - 7)
+    assert sizes[:7] == [M] * 7 and sizes[7:] == [2 * M] * (T - 7)
     for b in range(B):
         ref = we.run_filter(gt.trial(b), DYN, meas, ys[b])
         np.testing.assert_allclose(run.means[b], ref.means, rtol=0, atol=1e-12)
@@ -170,8 +169,8 @@ def test_trials_reuse_the_covariance_part_at_the_fixed_point(monkeypatch):
     from wasserstein_est import trials
 
     calls = []
-    real = trials._scalar_covariance_part
-    monkeypatch.setattr(trials, "_scalar_covariance_part", lambda covs, *a: calls.append(1) or real(covs, *a))
+    real = trials.covariance_part_batch
+    monkeypatch.setattr(trials, "covariance_part_batch", lambda covs, *a: calls.append(1) or real(covs, *a))
     rng = np.random.default_rng(30)
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
     B, T = 4, 300

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from .distributions import GaussianMixture
 from ._validation import as_measurement_batch
-from .kalman import CovarianceForm, LinearUpdateBatch, check_linearization, linear_update_batch, measurement_batch
+from .kalman import (CovarianceForm, LinearUpdateBatch, check_linearization, fast_linear_update_batch,
+                     linear_update_batch, measurement_batch)
 from .measurement import LinearMeasurement
 from .nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
@@ -116,17 +117,16 @@ def gsf_step(
     _check_mixture_pair(prior_mixture, meas)
     check_linearization(meas, linearization)
     yv = meas.check_y(y)
-    C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization, unscented_params)
-    b = linear_update_batch(
-        prior_mixture.means,
-        prior_mixture.covs,
-        C,
-        R,
-        yv,
-        covariance_form=covariance_form,
-        offsets=offsets,
-        residual=innovation_residual(meas),
-    )
+    b = None
+    if type(meas) is LinearMeasurement and covariance_form == "joseph":  # the batched kernels, unguarded
+        C, R = meas.C, meas.R
+        b = fast_linear_update_batch(prior_mixture.means, prior_mixture.covs, meas, yv, FAR_SIGMA**2)
+    if b is None:  # a nonlinear sensor, or data outside the kernels' range: the guarded update
+        C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization,
+                                         unscented_params)
+        b = linear_update_batch(prior_mixture.means, prior_mixture.covs, C, R, yv,
+                                covariance_form=covariance_form, offsets=offsets,
+                                residual=innovation_residual(meas))
     # weights from the log-likelihoods relative to the nearest component (see linear_update_batch):
     # a measurement 1e8 sigma away still gives the weights to ~1e-8, not to exp(+-1)
     logw, lse = bayes_log_weights(prior_mixture.weights, b.relative_log_likelihoods)

@@ -646,3 +646,263 @@ def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unsce
                                           name="innovation covariance C P C^T + R",
                                           residual=innovation_residual(meas))
     return [Gaussian._trusted(means[t, 0], covs[0]) for t in range(Yv.shape[0])]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Batched kernels on stacks of K components (the GSF's M components, the trials' B x M): validated arrays
+# in, no guards; every result comes with a mask ``ok`` of the components inside the benign range, and the
+# callers send the others through :func:`linear_update_batch` (which raises or returns its guarded result).
+# ---------------------------------------------------------------------------------------------------------
+
+#: Stacks of at least SMALL_STACK matrices of size up to SMALL_DIM are factored and solved by closed-form
+#: column recursions on the stack's entries (a few elementwise NumPy calls per entry) instead of one LAPACK
+#: call per matrix (NumPy's stacked ``cholesky`` / ``solve`` cost ~0.1-0.3 us of fixed overhead per matrix,
+#: so they win on short stacks and lose on long ones).
+SMALL_DIM, SMALL_STACK = 6, 48
+
+
+def stack_right(X: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """X_k A for a stack X (K, p, q) and one A (q, r), as one BLAS product (K p, q) x (q, r)."""
+    K, p, q = X.shape
+    return (np.ascontiguousarray(X).reshape(K * p, q) @ A).reshape(K, p, A.shape[1])
+
+
+def gram(A: np.ndarray) -> np.ndarray:
+    """A_k A_k^T for a stack (K, n, q), exactly symmetric.
+
+    For small q a sum of q outer products of columns (elementwise passes), else a stacked matmul
+    (a stack of tiny matrix products costs ~0.1 us per matrix in NumPy, the passes much less).
+    """
+    q = A.shape[-1]
+    if q > 8:
+        return A @ np.swapaxes(A, -1, -2)
+    G = A[:, :, None, 0] * A[:, None, :, 0]
+    for j in range(1, q):
+        G += A[:, :, None, j] * A[:, None, :, j]
+    return G
+
+
+def small_cholesky(S: np.ndarray) -> np.ndarray:
+    r"""Lower Cholesky factors of a stack (K, m, m) by the column recursion (elementwise over the stack).
+
+    .. math:: L_{jj} = \sqrt{S_{jj} - \textstyle\sum_{k<j} L_{jk}^2}, \quad
+              L_{ij} = (S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}) / L_{jj} \quad (i > j).
+
+    Call under ``np.errstate(all="ignore")``: where S_k is not positive definite a diagonal entry is
+    NaN or not positive (see :func:`factor_ok`).
+    """
+    m = S.shape[-1]
+    L = np.zeros_like(S)
+    for j in range(m):
+        d = S[:, j, j]
+        for k in range(j):
+            d = d - L[:, j, k] * L[:, j, k]
+        r = np.sqrt(d)
+        L[:, j, j] = r
+        for i in range(j + 1, m):
+            e = S[:, i, j]
+            for k in range(j):
+                e = e - L[:, i, k] * L[:, j, k]
+            L[:, i, j] = e / r
+    return L
+
+
+def factor_ok(L: np.ndarray) -> np.ndarray:
+    """(K,) bool: the factors whose diagonal is positive (the matrix was numerically positive definite)."""
+    return (np.diagonal(L, axis1=-2, axis2=-1) > 0.0).all(axis=-1)
+
+
+def stack_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower Cholesky factors of a stack (K, m, m) and the mask of the positive definite ones.
+
+    The column recursion (:func:`small_cholesky`) for long stacks of small matrices, else LAPACK
+    (failing matrices found one by one); a failed factor is the identity.  Call under
+    ``np.errstate(all="ignore")``.
+    """
+    K, m, _ = S.shape
+    if K >= SMALL_STACK and m <= SMALL_DIM:
+        L = small_cholesky(S)
+        ok = factor_ok(L)
+    else:
+        ok = np.ones(K, dtype=bool)
+        try:
+            return np.linalg.cholesky(S), ok
+        except np.linalg.LinAlgError:
+            L = np.empty_like(S)
+            for k in range(K):  # one by one: an eigenvalue test can pass where Cholesky fails
+                try:
+                    L[k] = np.linalg.cholesky(S[k])
+                except np.linalg.LinAlgError:
+                    ok[k], L[k] = False, np.eye(m)
+            return L, ok
+    if not ok.all():
+        L = np.where(ok[:, None, None], L, np.eye(m))
+    return L, ok
+
+
+def small_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Z with L_k Z_k = B_k for lower-triangular L (K, m, m) and B (K, m, r): forward substitution."""
+    m = L.shape[-1]
+    Z = np.empty_like(B)
+    for j in range(m):
+        e = B[:, j]
+        for k in range(j):
+            e = e - L[:, j, k, None] * Z[:, k]
+        Z[:, j] = e / L[:, j, j, None]
+    return Z
+
+
+def stack_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Z with L_k Z_k = B_k (L lower triangular): :func:`small_forward` or LAPACK, as :func:`stack_cholesky`."""
+    K, m, _ = L.shape
+    return small_forward(L, B) if K >= SMALL_STACK and m <= SMALL_DIM else np.linalg.solve(L, B)
+
+
+def stack_cho_solve(L: np.ndarray, B: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """X with S_k X_k = B_k given the Cholesky factors L_k of S_k: forward and back substitution on the
+    factors for long stacks of small matrices, else one LAPACK solve with S (cheaper than two)."""
+    K, m, _ = L.shape
+    if not (K >= SMALL_STACK and m <= SMALL_DIM):
+        return np.linalg.solve(S, B)
+    X = small_forward(L, B)
+    for j in range(m - 1, -1, -1):
+        e = X[:, j]
+        for k in range(j + 1, m):
+            e = e - L[:, k, j, None] * X[:, k]
+        X[:, j] = e / L[:, j, j, None]
+    return X
+
+
+def psd_roots(P: np.ndarray) -> np.ndarray:
+    """Factors L_k L_k^T = P_k of a stack: Cholesky, with the eigendecomposition factor where P_k is singular."""
+    L, ok = stack_cholesky(P)
+    if not ok.all():
+        L[~ok] = psd_factor(P[~ok])
+    return L
+
+
+def joseph_gram(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R_factor: np.ndarray) -> np.ndarray:
+    r"""The Joseph form of :func:`joseph_covariance` for a shared sensor, given :math:`L_R` (one per sensor).
+
+    :math:`F F^T` with :math:`F = [L_{P_k} - K_k (C L_{P_k}),\; K_k L_R]`, as two Gram sums; stacks
+    (K, n, n), (K, n, m), one C (m, n) and :math:`L_R` (m, m).
+    """
+    LP = psd_roots(covs)
+    CL = stack_right(np.swapaxes(LP, -1, -2), C.T)  # (K, n, m): (C L_P)^T
+    m = C.shape[0]
+    if m <= 3:
+        AL = LP - gains[:, :, None, 0] * CL[:, None, :, 0]
+        for j in range(1, m):
+            AL -= gains[:, :, None, j] * CL[:, None, :, j]
+    else:
+        AL = LP - gains @ np.swapaxes(CL, -1, -2)
+    return gram(AL) + gram(stack_right(gains, R_factor))
+
+
+class CovariancePartBatch(NamedTuple):
+    """The data-free part of the batched Kalman update of K components (constant sensor)."""
+
+    S: np.ndarray  #: S_k = C P_k C^T + R (K, m, m)
+    chol: np.ndarray  #: lower Cholesky factors of S_k (K, m, m); for m = 1 S_k itself (K,)
+    log_norm: np.ndarray  #: log det S_k + m log(2 pi), (K,)
+    gains: np.ndarray  #: K_k (K, n, m); for m = 1 (K, n)
+    post_covs: np.ndarray  #: Joseph-form posterior covariances (K, n, n)
+    ok: np.ndarray  #: (K,) bool: S_k positive definite and inside the range that needs no rescaling
+
+    def take(self, index: np.ndarray) -> "CovariancePartBatch":
+        """The part of the components ``index`` (an integer array; repeats allowed)."""
+        return CovariancePartBatch(*(a[index] for a in self))
+
+
+def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_factor: np.ndarray
+                          ) -> CovariancePartBatch:
+    r"""Gains, innovation and posterior covariances of K components, batched, no data (Joseph form).
+
+    .. math:: S_k = C P_k C^T + R, \quad K_k = P_k C^T S_k^{-1}, \quad
+              P_k^+ = (I - K_k C) P_k (I - K_k C)^T + K_k R K_k^T,
+
+    with the factors of :func:`stack_cholesky` (closed-form column recursions for long stacks of
+    small matrices, LAPACK otherwise; the scalar formulas for m = 1).  Call under ``np.errstate(all="ignore")``; the
+    components outside the kernel's range have ``ok`` False (their numbers are not to be used).
+    """
+    K, n = covs.shape[:2]
+    m = C.shape[0]
+    if m == 1:
+        return _scalar_covariance_part_batch(covs, C[0], float(R[0, 0]))
+    PCt = stack_right(covs, C.T)  # (K, n, m) = P_k C^T = (C P_k)^T, P_k symmetric
+    S = symmetric_part(stack_right(np.swapaxes(PCt, -1, -2), C.T) + R)
+    smax = np.max(np.abs(S), axis=(-2, -1))
+    ok = (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+    if not ok.all():
+        S = np.where(ok[:, None, None], S, np.eye(m))
+    L, pd = stack_cholesky(S)
+    if not pd.all():
+        ok &= pd
+        S = np.where(ok[:, None, None], S, np.eye(m))
+    gains = np.swapaxes(stack_cho_solve(L, np.swapaxes(PCt, -1, -2), S), -1, -2)
+    log_norm = chol_logdet(L) + m * _LOG_2PI
+    return CovariancePartBatch(S, L, log_norm, gains, joseph_gram(covs, gains, C, R_factor), ok)
+
+
+def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
+    """:func:`covariance_part_batch` for a scalar sensor y = c^T x + n, n ~ N(0, r): elementwise, no solve."""
+    K, n = covs.shape[:2]
+    CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
+    s = CP @ c + r  # S_k
+    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
+    s = np.where(ok, s, 1.0)
+    gains = CP / s[:, None]  # (K, n)
+    # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
+    LP = psd_roots(covs)
+    cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
+    post_covs = gram(LP - gains[:, :, None] * cL[:, None, :])
+    if r > 0.0:
+        post_covs += r * gains[:, :, None] * gains[:, None, :]
+    return CovariancePartBatch(s[:, None, None], s, np.log(s) + _LOG_2PI, gains, symmetric_part(post_covs), ok)
+
+
+def mean_part_batch(means: np.ndarray, Y: np.ndarray, C: np.ndarray, part: CovariancePartBatch):
+    r"""The data part: ``(post means (K, n), log-likelihoods (K,), squared Mahalanobis (K,), innovations (K, m))``.
+
+    .. math:: \nu_k = y_k - C x_k, \quad x_k^+ = x_k + K_k \nu_k, \quad
+              \log p(y_k) = -\tfrac12 (\nu_k^T S_k^{-1} \nu_k + \log\det S_k + m \log 2\pi).
+
+    ``Y`` is (K, m), or (m,) for one measurement shared by the components.
+    """
+    m = C.shape[0]
+    if m == 1:
+        nu = Y[..., 0] - means @ C[0]
+        maha = nu * nu / part.chol
+        post = means + part.gains * nu[:, None]
+        nu = nu[:, None]
+    else:
+        nu = Y - means @ C.T  # (K, m)
+        z = stack_forward(part.chol, nu[..., None])[..., 0]
+        maha = np.einsum("ki,ki->k", z, z)
+        post = means + np.einsum("kij,kj->ki", part.gains, nu)
+    return post, -0.5 * (maha + part.log_norm), maha, nu
+
+
+def fast_linear_update_batch(means: np.ndarray, covs: np.ndarray, meas: LinearMeasurement, y: np.ndarray,
+                             max_maha: float) -> LinearUpdateBatch | None:
+    r""":func:`linear_update_batch` (Joseph form, a linear sensor) by the batched kernels, or None.
+
+    The numbers are those of :func:`linear_update_batch` to round-off.  Its relative Mahalanobis
+    distances (:func:`relative_mahalanobis`) matter only for a measurement far from every component;
+    here, with the smallest squared distance :math:`d_r` below ``max_maha``, the differences
+    :math:`d_i - d_r` are taken directly (error ~ eps * ``max_maha``).  None -- the caller then runs
+    :func:`linear_update_batch`, whose guards decide -- when a component leaves the kernel's range
+    (:func:`covariance_part_batch`), a result is not finite, or :math:`d_r \ge` ``max_maha``.
+    """
+    C = meas.C
+    with np.errstate(all="ignore"):
+        part = covariance_part_batch(covs, C, meas.R, meas.R_factor)
+        if not part.ok.all():
+            return None
+        post_means, loglik, maha, nu = mean_part_batch(means, y, C, part)
+        maha_r = float(maha.min())
+        if not (maha_r < max_maha and math.isfinite(loglik.sum() + post_means.sum() + part.post_covs.sum())):
+            return None
+    gains = part.gains[:, :, None] if C.shape[0] == 1 else part.gains
+    return LinearUpdateBatch(gains, nu, part.S, loglik, post_means, part.post_covs, loglik + 0.5 * maha_r,
+                             -0.5 * maha_r)

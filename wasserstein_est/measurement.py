@@ -16,6 +16,7 @@ import numpy as np
 
 from ._validation import as_measurement_matrix, as_square, check_array, check_measurement, freeze
 from .distributions import _Frozen
+from .linalg import psd_factor
 
 
 class LinearMeasurement(_Frozen):
@@ -40,7 +41,7 @@ class LinearMeasurement(_Frozen):
         not symmetric (unless ``symmetrize``) or not PSD.
     """
 
-    __slots__ = ("_C", "_R")
+    __slots__ = ("_C", "_R", "_R_factor")
 
     def __init__(self, C, R, *, symmetrize: bool = False):
         Cm = check_array(C, "C")
@@ -61,6 +62,25 @@ class LinearMeasurement(_Frozen):
     def R(self) -> np.ndarray:
         """Noise covariance, shape (m, m)."""
         return self._R
+
+    @property
+    def R_factor(self) -> np.ndarray:
+        r"""A factor :math:`L_R` with :math:`L_R L_R^T = R`, shape (m, m), computed once per sensor.
+
+        The lower Cholesky factor, or for a singular ``R`` the eigendecomposition
+        factor :math:`U \Lambda_+^{1/2}` (:func:`~wasserstein_est.linalg.psd_factor`);
+        the Joseph form's Gram product uses it at every update.
+        """
+        try:
+            return self._R_factor
+        except AttributeError:
+            pass
+        try:
+            L = np.linalg.cholesky(self._R)
+        except np.linalg.LinAlgError:
+            L = psd_factor(self._R)
+        object.__setattr__(self, "_R_factor", freeze(L))
+        return L
 
     @property
     def dim_state(self) -> int:

@@ -36,11 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._validation import check_array, check_covariance, check_weights, freeze
-from .distributions import _LOG_2PI, Gaussian, GaussianMixture, _Frozen
+from .distributions import Gaussian, GaussianMixture, _Frozen
 from .dynamics import LinearDynamics
 from .gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from .kalman import _FAST_RANGE, joseph_covariance, kalman_step
-from .linalg import chol_logdet, chol_solve, psd_factor, symmetric_part
+from .kalman import CovariancePartBatch, covariance_part_batch, kalman_step, mean_part_batch, stack_right
+from .linalg import symmetric_part
 from .measurement import LinearMeasurement
 from .prediction import predict
 
@@ -283,45 +283,99 @@ class TrialsStep:
     measured: np.ndarray  #: (B,) bool
 
 
-def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = None):
-    """Batched Kalman update of K components (K, n), (K, n, n) with measurements (K, m).
+class _Groups:
+    """Trials whose covariances are equal bit for bit, tracked from step to step, so that their
+    covariance part is computed once per group (the part does not see the data).
+
+    Trials started from one prior (:meth:`GaussianTrials.repeat`) form one group; a missing
+    measurement splits a group into the trials that had one and those that had none.  Before a
+    group's part is reused, its members' covariances are compared bit for bit with the group's
+    first member, and any member that differs leaves the group, so the sharing never assumes what
+    it has not checked.  A ``period`` of M counts the M components of a mixture trial as one
+    covariance of the group.  Once every trial is its own group, nothing is tracked.
+
+    The shared numbers equal those of computing every trial to round-off (a product on a stack of
+    one group may round differently from one on the whole stack).  The last computed part is also
+    kept with its covariances' bits: when they repeat from one step to the next (the Riccati
+    recursion's floating-point fixed point) it is reused, bit for bit.
+    """
+
+    def __init__(self, covs: np.ndarray, period: int):
+        B = covs.shape[0] // period
+        bits = _trial_bits(covs, period)
+        self.period = period
+        self.last_bits = self.last_part = None
+        if (bits == bits[:1]).all():  # one prior for all trials, as GaussianTrials.repeat gives
+            self._renumber(np.zeros(B, dtype=np.intp))
+        else:
+            self._renumber(np.unique(bits, axis=0, return_inverse=True)[1])
+
+    def part(self, covs: np.ndarray, meas, trials: np.ndarray | None) -> CovariancePartBatch:
+        """The covariance part of the components of ``trials`` (trial indices; None: all)."""
+        flat = covs if trials is None else covs[_components(trials, self.period)]
+        if self.n_groups == self.labels.shape[0]:  # all distinct
+            return self._compute(flat, meas)
+        sel = np.arange(self.labels.shape[0]) if trials is None else trials
+        bits = _trial_bits(flat, self.period)
+        first, inverse = self._groups_of(sel)
+        same = (bits == bits[first][inverse]).all(axis=1)
+        if not same.all():  # a member whose covariances differ from its group's first: its own group
+            self._detach(sel[~same])
+            first, inverse = self._groups_of(sel)
+        part = self._compute(flat[_components(first, self.period)], meas)
+        return part.take(_components(inverse, self.period)) if len(first) < len(sel) else part
+
+    def _groups_of(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For the trials ``sel``: the position in ``sel`` of each group's first trial, and each trial's group."""
+        _, first, inverse = np.unique(self.labels[sel], return_index=True, return_inverse=True)
+        return first, inverse.reshape(-1)
+
+    def _detach(self, trials: np.ndarray) -> None:
+        self.labels[trials] = self.labels.max() + 1 + np.arange(len(trials))
+        self._renumber(self.labels)
+
+    def _renumber(self, labels: np.ndarray) -> None:
+        self.labels = np.unique(labels, return_inverse=True)[1].reshape(-1)
+        self.n_groups = int(self.labels.max()) + 1
+
+    def _compute(self, covs: np.ndarray, meas) -> CovariancePartBatch:
+        bits = np.ascontiguousarray(covs).view(np.uint64)
+        if self.last_bits is not None and np.array_equal(self.last_bits, bits):
+            return self.last_part
+        with np.errstate(all="ignore"):
+            part = covariance_part_batch(covs, meas.C, meas.R, meas.R_factor)
+        self.last_bits, self.last_part = bits.copy(), part
+        return part
+
+    def split(self, measured: np.ndarray) -> None:
+        """After a step: trials of a group with and without a measurement now differ."""
+        if self.n_groups < self.labels.shape[0] and measured.any() and not measured.all():
+            self._renumber(2 * self.labels + measured)
+
+
+def _trial_bits(covs: np.ndarray, period: int) -> np.ndarray:
+    """The bits of a stack of K = B x period covariances as (B, period n n) uint64 rows, one per trial."""
+    return np.ascontiguousarray(covs).view(np.uint64).reshape(covs.shape[0] // period, -1)
+
+
+def _components(trials: np.ndarray, period: int) -> np.ndarray:
+    """Indices into a stack of B x period components of the components of ``trials``."""
+    if period == 1:
+        return trials
+    return (trials[:, None] * period + np.arange(period)).reshape(-1)
+
+
+def _linear_kernel(means, covs, meas, Y, part: CovariancePartBatch):
+    """Batched Kalman update of K components (K, n), (K, n, n) with measurements (K, m), given the
+    covariance part (:func:`~wasserstein_est.kalman.covariance_part_batch`).
 
     Returns post means, post covs, log-likelihoods (K,), squared Mahalanobis (K,), and a bool
     mask (K,) of the components the kernel handled (False: send to the per-trial function).
-
-    The covariance part (gains, innovation and posterior covariances) does not see the data.
-    When the covariances repeat with ``period`` bit for bit (trials started from one prior
-    covariance, :meth:`GaussianTrials.repeat`: the K = B x period covariances are B copies
-    of ``period`` ones at every step) it is computed for one period and repeated.  The
-    numbers equal those of computing it K times to round-off, not bit for bit: NumPy's
-    and BLAS's products on a stack of one may round differently from a stack of K (so a
-    trial's last bits can depend on whether the other trials share its covariance).  A
-    ``cache`` dict (one per run, same sensor) keeps the last covariance part with its
-    covariances: once the stack repeats bit for bit from one step to the next (the
-    Riccati recursion's floating-point fixed point) the part is reused, bit for bit.
     """
     K = means.shape[0]
-    bits = np.ascontiguousarray(covs).view(np.uint64)
-    if cache is not None and cache.get("bits") is not None and np.array_equal(cache["bits"], bits):
-        part = cache["part"]
-    else:
-        shared = K > period and _repeats(bits, period)
-        part_covs = covs[:period] if shared else covs
-        with np.errstate(all="ignore"):
-            if C.shape[0] == 1:
-                part = _scalar_covariance_part(part_covs, C[0], float(R[0, 0]))
-            else:
-                part = _covariance_part(part_covs, C, R)
-        if shared:
-            part = tuple(np.tile(a, (K // period,) + (1,) * (a.ndim - 1)) for a in part)
-        if cache is not None:
-            cache["bits"], cache["part"] = bits.copy(), part
     with np.errstate(all="ignore"):
-        if C.shape[0] == 1:
-            post_means, loglik, maha = _scalar_mean_part(means, Y[:, 0], C[0], *part[:3])
-        else:
-            post_means, loglik, maha = _mean_part(means, Y, C, *part[:3])
-        post_covs, ok = part[3].copy(), part[4].copy()  # the caller may write into its results
+        post_means, loglik, maha, _ = mean_part_batch(means, Y, meas.C, part)
+        post_covs, ok = part.post_covs.copy(), part.ok.copy()  # the caller may write into its results
         if not np.isfinite(loglik.sum() + post_means.sum() + post_covs.sum()):  # O(1) test where all is finite
             ok &= np.isfinite(loglik + post_means.sum(axis=-1) + post_covs.sum(axis=(-2, -1)))
     if K and not ok.all():
@@ -331,104 +385,10 @@ def _linear_kernel(means, covs, C, R, Y, period: int = 1, cache: dict | None = N
     return post_means, post_covs, loglik, maha, ok
 
 
-def _repeats(bits: np.ndarray, period: int) -> bool:
-    """Whether a stack (K, n, n) (its bits, as uint64) is K / period copies of its first ``period`` matrices."""
-    K = bits.shape[0]
-    if K % period:
-        return False
-    bits = bits.reshape(K // period, period, -1)
-    return bool((bits == bits[:1]).all())
-
-
-def _covariance_part(covs, C, R):
-    """The data-free part of :func:`_linear_kernel` for m > 1: (L of S, log det S, gains, post covs, ok)."""
-    CP = C @ covs  # (K, m, n)
-    S = symmetric_part(CP @ C.T + R)
-    smax = np.max(np.abs(S), axis=(-2, -1))
-    ok = (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])
-    if not ok.all():
-        S = np.where(ok[:, None, None], S, np.eye(S.shape[-1]))
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:  # find the failing components; the per-trial function names the error
-        L = np.empty_like(S)
-        for k in range(S.shape[0]):  # one by one: an eigenvalue test can pass where Cholesky fails
-            try:
-                L[k] = np.linalg.cholesky(S[k])
-            except np.linalg.LinAlgError:
-                ok[k], L[k] = False, np.eye(S.shape[-1])
-    gains = np.swapaxes(chol_solve(L, CP), -1, -2)  # (K, n, m) = P C^T S^-1
-    return L, chol_logdet(L), gains, joseph_covariance(covs, gains, C, R), ok
-
-
-def _mean_part(means, Y, C, L, logdet, gains):
-    """The data part of :func:`_linear_kernel` for m > 1: (post means, log-likelihoods, squared Mahalanobis)."""
-    nu = Y - means @ C.T  # (K, m)
-    maha = np.einsum("ki,ki->k", nu, chol_solve(L, nu[..., None])[..., 0])
-    loglik = -0.5 * (maha + logdet + C.shape[0] * _LOG_2PI)
-    return means + np.einsum("kij,kj->ki", gains, nu), loglik, maha
-
-
-def _right(X: np.ndarray, A: np.ndarray) -> np.ndarray:
-    """X_k A for a stack X (K, p, q) and one A (q, r), as one BLAS product (K p, q) x (q, r)."""
-    K, p, q = X.shape
-    return (X.reshape(K * p, q) @ A).reshape(K, p, A.shape[1])
-
-
 def _sandwich(F: np.ndarray, P: np.ndarray) -> np.ndarray:
     """F P_k F^T for a stack P (K, n, n), as two BLAS products (P_k symmetric up to round-off)."""
-    Z = _right(P, F.T)  # P_k F^T
-    return np.swapaxes(_right(np.swapaxes(Z, -1, -2), F.T), -1, -2)  # (Z_k^T F^T)^T = F Z_k
-
-
-def _psd_roots(P: np.ndarray) -> np.ndarray:
-    """Cholesky factors of a stack, with the eigendecomposition factor for the singular ones."""
-    try:
-        return np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        return psd_factor(P)
-
-
-def _scalar_covariance_part(covs, c, r):
-    """The data-free part of :func:`_linear_kernel` for a scalar sensor y = c^T x + n, n ~ N(0, r).
-
-    Returns (S_k, log S_k, gains (K, n), post covs, ok); elementwise, no batched solve.
-    """
-    K, n = covs.shape[:2]
-    CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
-    s = CP @ c + r  # S_k
-    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
-    s = np.where(ok, s, 1.0)
-    gains = CP / s[:, None]  # (K, n)
-    # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
-    LP = _psd_roots(covs)
-    cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
-    AL = LP - gains[:, :, None] * cL[:, None, :]
-    post_covs = _gram(AL)
-    if r > 0.0:
-        post_covs += r * gains[:, :, None] * gains[:, None, :]
-    return s, np.log(s), gains, symmetric_part(post_covs), ok
-
-
-def _gram(A: np.ndarray) -> np.ndarray:
-    """A_k A_k^T for a stack (K, n, q): a sum of q outer products of columns for small q (a stack of
-    tiny matrix products costs ~0.1 us per matrix in NumPy, the q elementwise passes much less), exactly
-    symmetric either way."""
-    q = A.shape[-1]
-    if q > 8:
-        return A @ np.swapaxes(A, -1, -2)
-    G = A[:, :, None, 0] * A[:, None, :, 0]
-    for j in range(1, q):
-        G += A[:, :, None, j] * A[:, None, :, j]
-    return G
-
-
-def _scalar_mean_part(means, y, c, s, log_s, gains):
-    """The data part for a scalar sensor: (post means, log-likelihoods, squared Mahalanobis)."""
-    nu = y - means @ c
-    maha = nu * nu / s
-    loglik = -0.5 * (maha + log_s + _LOG_2PI)
-    return means + gains * nu[:, None], loglik, maha
+    Z = stack_right(P, F.T)  # P_k F^T
+    return np.swapaxes(stack_right(np.swapaxes(Z, -1, -2), F.T), -1, -2)  # (Z_k^T F^T)^T = F Z_k
 
 
 def _retry(b: int, fn):
@@ -474,15 +434,21 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
     return _kalman_trials(prior.means, prior.covs, meas, Yv, measured)
 
 
-def _kalman_trials(means, covs, meas, Yv, measured, cache: dict | None = None) -> TrialsStep:
-    pm, pc, ll, _, ok = _linear_kernel(means, covs, meas.C, meas.R, Yv, cache=cache)
-    for b in np.flatnonzero(~ok & measured):
+def _kalman_trials(means, covs, meas, Yv, measured, groups: _Groups | None = None) -> TrialsStep:
+    groups = _Groups(covs, 1) if groups is None else groups
+    if measured.all():
+        pm, pc, ll, _, ok = _linear_kernel(means, covs, meas, Yv, groups.part(covs, meas, None))
+    else:  # the kernel runs on the measured trials only; the others keep their prior
+        idx = np.flatnonzero(measured)
+        pm, pc, ll = means.copy(), covs.copy(), np.zeros(len(measured))
+        pm[idx], pc[idx], ll[idx], _, sub_ok = _linear_kernel(means[idx], covs[idx], meas, Yv[idx],
+                                                              groups.part(covs, meas, idx))
+        ok = np.ones(len(measured), dtype=bool)
+        ok[idx] = sub_ok
+    for b in np.flatnonzero(~ok):
         step = _retry(int(b), lambda b=b: kalman_step(Gaussian._trusted(means[b], covs[b]), meas, Yv[b]))
         pm[b], pc[b], ll[b] = step.posterior.mean, step.posterior.cov, step.log_likelihood
-    if not measured.all():
-        pm = np.where(measured[:, None], pm, means)
-        pc = np.where(measured[:, None, None], pc, covs)
-        ll = np.where(measured, ll, 0.0)
+    groups.split(measured)
     return TrialsStep(GaussianTrials._trusted(pm, pc), freeze(ll), freeze(measured))
 
 
@@ -524,10 +490,12 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
     return _gsf_trials(prior.weights, prior.means, prior.covs, meas, Yv, measured)
 
 
-def _gsf_trials(w, means, covs, meas, Yv, measured, cache: dict | None = None) -> TrialsStep:
+def _gsf_trials(w, means, covs, meas, Yv, measured, groups: _Groups | None = None) -> TrialsStep:
     B, M, n = means.shape
-    pm, pc, ll, maha, ok = _linear_kernel(means.reshape(B * M, n), covs.reshape(B * M, n, n), meas.C, meas.R,
-                                          np.repeat(Yv, M, axis=0), period=M, cache=cache)
+    flat_means, flat_covs = means.reshape(B * M, n), covs.reshape(B * M, n, n)
+    groups = _Groups(flat_covs, M) if groups is None else groups
+    part = groups.part(flat_covs, meas, None)
+    pm, pc, ll, maha, ok = _linear_kernel(flat_means, flat_covs, meas, np.repeat(Yv, M, axis=0), part)
     pm, pc, ll = pm.reshape(B, M, n), pc.reshape(B, M, n, n), ll.reshape(B, M)
     trial_ok = ok.reshape(B, M).all(axis=1) & (maha.reshape(B, M).min(axis=1) < FAR_SIGMA**2)
     with np.errstate(divide="ignore"):
@@ -542,6 +510,7 @@ def _gsf_trials(w, means, covs, meas, Yv, measured, cache: dict | None = None) -
     pm = np.where(measured[:, None, None], pm, means)
     pc = np.where(measured[:, None, None, None], pc, covs)
     evidence = np.where(measured, evidence, 0.0)
+    groups.split(measured)
     return TrialsStep(MixtureTrials._trusted(post_w, pm, pc), freeze(evidence), freeze(measured))
 
 
@@ -661,13 +630,13 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         W, CM, CC = np.empty((B, T, Mc)), np.empty((B, T, Mc, n)), np.empty((B, T, Mc, n, n))
     w = belief.weights if mix else None
     x, P = belief.means, belief.covs
-    cache = {}  # the last covariance part (constant sensor), reused while the covariances repeat
+    groups = _Groups(P.reshape(-1, n, n), belief.n_components if mix else 1)  # trials sharing covariances
     for k in range(T):
         if not update_first:
             x, P = _predict_arrays(x, P, dynamics)
         Yk, meas_k = rows[k]
-        step = (_gsf_trials(w, x, P, meas, Yk, meas_k, cache) if mix
-                else _kalman_trials(x, P, meas, Yk, meas_k, cache))
+        step = (_gsf_trials(w, x, P, meas, Yk, meas_k, groups) if mix
+                else _kalman_trials(x, P, meas, Yk, meas_k, groups))
         post = step.posterior
         x, P = post.means, post.covs
         lls[:, k], measured[:, k] = step.log_likelihoods, meas_k
