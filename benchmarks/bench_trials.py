@@ -1,12 +1,17 @@
 """Many trials at once: run_filter_trials against per-trial loops (FilterPy for Kalman, gsf_update for the GSF).
 
-Run:  python benchmarks/bench_trials.py [--trials 1000] [--steps 100]
-Needs FilterPy (the ``test`` extra).  Prints a Markdown table of the time per
-trial-step (median of interleaved rounds) and the speed-up (median of the per-round ratios); the loops are timed on a
-subset of trials (their cost per trial-step does not depend on B).  The Kalman
-filter runs twice: every trial from one prior (``GaussianTrials.repeat``, as
-in a Monte Carlo study: the covariance part is then the same for all trials
-and computed once per step) and from B distinct priors (computed B times).
+Run:  python benchmarks/bench_trials.py [--trials 1000] [--steps 100] [--repeats 5]
+Needs FilterPy (the ``test`` extra).  BLAS is pinned to one thread (threadpoolctl).  Prints a
+Markdown table of the time per trial-step (median of interleaved rounds) and the speed-up (median
+of the per-round ratios), with the state dimension n, the sensor dimension m and the share of
+missing measurement rows; the loops are timed on a subset of trials (their cost per trial-step does
+not depend on B).  The Kalman filter runs on a 2-state constant-velocity model with a scalar sensor
+and on a 4-state one with a 2-D position sensor: every trial from one prior
+(``GaussianTrials.repeat``, as in a Monte Carlo study: the covariance part is then the same for all
+trials and computed once per step), from B distinct priors (computed B times), and from one prior
+with 20 % of the rows missing at random (a missing row splits the trials into groups that share
+their covariances; after ~10 steps nearly every trial is its own group).  FilterPy's loop calls
+``update(None)`` on a missing row.
 """
 
 from __future__ import annotations
@@ -32,38 +37,66 @@ def _seconds(fn) -> float:
     return time.perf_counter() - t0
 
 
+def _models(n: int):
+    """The 2-state model with a scalar sensor, or the 4-state one with a 2-D position sensor."""
+    if n == 2:
+        return (we.LinearDynamics([[1.0, 1.0], [0.0, 1.0]], 0.01 * np.eye(2)),
+                we.LinearMeasurement([[1.0, 0.0]], [[0.5]]))
+    I2, Z2 = np.eye(2), np.zeros((2, 2))
+    return (we.LinearDynamics(np.block([[I2, I2], [Z2, I2]]), 0.01 * np.block([[I2 / 3, I2 / 2], [I2 / 2, I2]])),
+            we.LinearMeasurement(np.hstack([I2, Z2]), 0.5 * I2))
+
+
+def _fp_loop(belief, dyn, meas, ys, sub: int):
+    from filterpy.kalman import KalmanFilter
+
+    rows = [[None if np.isnan(r).all() else r for r in ys[b]] for b in range(sub)]
+
+    def run():
+        for b in range(sub):
+            kf = KalmanFilter(dim_x=dyn.dim_state, dim_z=meas.dim_meas)
+            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = belief.means[b].copy(), belief.covs[b].copy(), dyn.F, dyn.Q, \
+                meas.C, meas.R
+            for z in rows[b]:
+                kf.predict()
+                kf.update(z)
+
+    return run
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    from filterpy.kalman import KalmanFilter
+    from threadpoolctl import threadpool_limits
 
     B, T = args.trials, args.steps
     rng = np.random.default_rng(0)
-    F = np.array([[1.0, 1.0], [0.0, 1.0]])
-    Q, C, R = 0.01 * np.eye(2), np.array([[1.0, 0.0]]), np.array([[0.5]])
-    dyn, meas = we.LinearDynamics(F, Q), we.LinearMeasurement(C, R)
-    ys = rng.standard_normal((B, T, 1))
-    g = we.Gaussian([0.0, 1.0], np.eye(2))
-    gt = we.GaussianTrials.repeat(g, B)  # one prior for all trials: the covariance part is computed once
-    A = rng.standard_normal((B, 2, 2))
-    gd = we.GaussianTrials(rng.standard_normal((B, 2)), A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(2))  # distinct
     sub = max(1, min(B, 20))  # trials of the loops
-
-    def fp_loop(belief=gt):
-        for b in range(sub):
-            kf = KalmanFilter(dim_x=2, dim_z=1)
-            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = belief.means[b].copy(), belief.covs[b].copy(), F, Q, C, R
-            for k in range(T):
-                kf.predict()
-                kf.update(ys[b, k])
-
+    cases = {}  # name -> (batched, loop, n, m, missing share, target)
+    for n in (2, 4):
+        dyn, meas = _models(n)
+        m = meas.dim_meas
+        ys = rng.standard_normal((B, T, m))
+        ysm = ys.copy()
+        ysm[rng.random((B, T)) < 0.2] = np.nan
+        gt = we.GaussianTrials.repeat(we.Gaussian(np.r_[0.0, 1.0, np.zeros(n - 2)], np.eye(n)), B)
+        A = rng.standard_normal((B, n, n))
+        gd = we.GaussianTrials(rng.standard_normal((B, n)), A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(n))
+        for label, belief, data, share in (("one prior", gt, ys, 0.0), ("B distinct priors", gd, ys, 0.0),
+                                           ("one prior, 20 % rows missing", gt, ysm, 0.2)):
+            cases[f"Kalman, {label}: run_filter_trials vs FilterPy predict+update"] = None  # placeholder order
+            cases[(n, label)] = (lambda b=belief, d=data, dy=dyn, me=meas: we.run_filter_trials(b, dy, me, d),
+                                 _fp_loop(belief, dyn, meas, data, sub), n, m, share, ">= 50x")
+    cases = {k: v for k, v in cases.items() if v is not None}
+    dyn, meas = _models(2)
     M = 10
     mix = we.GaussianMixture(rng.dirichlet(np.ones(M)), rng.standard_normal((M, 2)),
                              np.repeat(np.eye(2)[None], M, 0))
     mt = we.MixtureTrials.repeat(mix, B)
+    ys = rng.standard_normal((B, T, 1))
 
     def gsf_loop():
         for b in range(sub):
@@ -71,29 +104,25 @@ def main() -> None:
             for k in range(T):
                 belief = we.gsf_update(we.predict(belief, dyn), meas, ys[b, k])
 
-    cases = {"kalman": (lambda: we.run_filter_trials(gt, dyn, meas, ys), fp_loop),
-             "kalman_distinct": (lambda: we.run_filter_trials(gd, dyn, meas, ys), lambda: fp_loop(gd)),
-             "gsf": (lambda: we.run_filter_trials(mt, dyn, meas, ys), gsf_loop)}
+    cases[(2, f"GSF M={M}, one prior")] = (lambda: we.run_filter_trials(mt, dyn, meas, ys), gsf_loop, 2, 1, 0.0,
+                                          ">= 30x (loop: predict + gsf_update)")
     per = {name: ([], []) for name in cases}
-    for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
-        for name, (batched, loop) in cases.items():
-            per[name][0].append(_seconds(batched) / (B * T))
-            per[name][1].append(_seconds(loop) / (sub * T))
-    (t_batch, t_fp), (t_dbatch, t_dfp), (t_gbatch, t_gloop) = ((float(np.median(a)), float(np.median(b)))
-                                                               for a, b in per.values())
-    ratio = {name: float(np.median(np.divide(b, a))) for name, (a, b) in per.items()}
+    with threadpool_limits(1):
+        for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
+            for name, (batched, loop, *_rest) in cases.items():
+                per[name][0].append(_seconds(batched) / (B * T))
+                per[name][1].append(_seconds(loop) / (sub * T))
     load = os.getloadavg()
-    print(f"machine: {machine_line()}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print(f"B = {B} trials, T = {T} steps, 2-state constant velocity, scalar sensor; loops over {sub} trials")
-    print_table(
-        ["filter", "batched (us / trial-step)", "per-trial loop (us / trial-step)", "speed-up", "target"],
-        [["Kalman, one prior: run_filter_trials vs FilterPy predict+update", f"{t_batch * 1e6:.2f}",
-          f"{t_fp * 1e6:.1f}", f"{ratio['kalman']:.0f}x", ">= 50x"],
-         ["Kalman, B distinct priors: the same", f"{t_dbatch * 1e6:.2f}", f"{t_dfp * 1e6:.1f}",
-          f"{ratio['kalman_distinct']:.0f}x", ">= 50x"],
-         [f"GSF M={M}: run_filter_trials vs predict+gsf_update loop", f"{t_gbatch * 1e6:.2f}",
-          f"{t_gloop * 1e6:.1f}", f"{ratio['gsf']:.0f}x", ">= 30x"]],
-    )
+    print(f"machine: {machine_line()}; BLAS 1 thread; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"B = {B} trials, T = {T} steps; loops over {sub} trials")
+    rows = []
+    for (n, label), (_, _, n_, m, share, target) in cases.items():
+        a, b = (np.array(v) for v in per[(n, label)])
+        rows.append([label, n_, m, f"{share:.0%}", f"{np.median(a) * 1e6:.2f}", f"{np.median(b) * 1e6:.1f}",
+                     f"{np.median(b / a):.0f}x", target])
+    print_table(["filter (Kalman: run_filter_trials vs FilterPy predict + update)", "n", "sensor dim m",
+                 "missing rows", "batched (us / trial-step)", "per-trial loop (us / trial-step)", "speed-up",
+                 "target"], rows)
 
 
 if __name__ == "__main__":

@@ -179,6 +179,14 @@ class GaussianMixture(_Frozen):
         return obj
 
     @classmethod
+    def _wrap(cls, weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> "GaussianMixture":
+        """Wrap float64 arrays that this library computed and has already checked finite (no check, no copy)."""
+        obj = object.__new__(cls)
+        for key, val in (("_weights", weights), ("_means", means), ("_covs", covs)):
+            object.__setattr__(obj, key, freeze(val))
+        return obj
+
+    @classmethod
     def from_sklearn(cls, gmm) -> "GaussianMixture":
         """Build from a fitted ``sklearn.mixture.GaussianMixture`` (any ``covariance_type``).
 

@@ -423,7 +423,7 @@ def _run_linear_kalman(belief: Gaussian, dynamics: LinearDynamics, meas: LinearM
                 if key in parts:
                     part = parts[key]
                 else:
-                    part = _fast_covariance_part(prior.cov, C, R, covariance_form)
+                    part = _fast_covariance_part(prior.cov, C, R, covariance_form, meas.R_factor)
                     if len(parts) < _REUSE_LIMIT:
                         parts[key] = part
                 moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from .distributions import GaussianMixture
 from ._validation import as_measurement_batch
-from .kalman import (CovarianceForm, LinearUpdateBatch, check_linearization, fast_linear_update_batch,
+from .kalman import (CovarianceForm, LinearUpdateBatch, _fast_y, check_linearization, fast_linear_update_batch,
                      linear_update_batch, measurement_batch)
 from .measurement import LinearMeasurement
 from .nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
@@ -116,12 +116,13 @@ def gsf_step(
     """
     _check_mixture_pair(prior_mixture, meas)
     check_linearization(meas, linearization)
-    yv = meas.check_y(y)
+    yv = _fast_y(y, meas)
     b = None
     if type(meas) is LinearMeasurement and covariance_form == "joseph":  # the batched kernels, unguarded
         C, R = meas.C, meas.R
         b = fast_linear_update_batch(prior_mixture.means, prior_mixture.covs, meas, yv, FAR_SIGMA**2)
-    if b is None:  # a nonlinear sensor, or data outside the kernels' range: the guarded update
+    fast = b is not None
+    if not fast:  # a nonlinear sensor, or data outside the kernels' range: the guarded update
         C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization,
                                          unscented_params)
         b = linear_update_batch(prior_mixture.means, prior_mixture.covs, C, R, yv,
@@ -132,7 +133,8 @@ def gsf_step(
     logw, lse = bayes_log_weights(prior_mixture.weights, b.relative_log_likelihoods)
     w = np.exp(logw)
     w /= w.sum()  # exact normalization of the float weights; logw already normalized
-    post = GaussianMixture._trusted(w, b.means, b.covs)
+    # the kernels' results are checked finite; the guarded update's are checked here
+    post = GaussianMixture._wrap(w, b.means, b.covs) if fast else GaussianMixture._trusted(w, b.means, b.covs)
     return GSFStep(post, b.gains, logw, lse + b.log_likelihood_offset, b, C, R)
 
 

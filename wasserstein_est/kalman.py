@@ -218,7 +218,7 @@ def linear_update_batch(
 _FAST_RANGE = (1e-140, 1e140)
 
 
-def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
+def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: str = "joseph"):
     r"""Kalman update of one Gaussian on validated arrays with LAPACK ``potrf``/``potrs``, or None.
 
     Returns ``(post_mean, post_cov, gain, innovation, S, log_likelihood)``
@@ -229,8 +229,9 @@ def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
     reach test is void.
     It is :func:`_fast_covariance_part` followed by :func:`_fast_mean_part`.
     """
+    C = meas.C
     with np.errstate(all="ignore"):
-        part = _fast_covariance_part(cov, C, R, covariance_form)
+        part = _fast_covariance_part(cov, C, meas.R, covariance_form, meas.R_factor)
         moved = None if part is None else _fast_mean_part(mean, y, C, part)
     if moved is None:
         return None
@@ -256,43 +257,77 @@ class _CovariancePart(NamedTuple):
     log_norm: float  #: log det S + m log(2 pi)
 
 
-def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | None:
+def _fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
-    Call under ``np.errstate(all="ignore")`` (a non-finite intermediate
-    makes it decline; an underflow to zero is harmless).
+    ``R_factor`` is :attr:`LinearMeasurement.R_factor` (factored once per sensor; factored here when
+    None).  Call under ``np.errstate(all="ignore")`` (a non-finite intermediate makes it decline; an
+    underflow to zero is harmless).
     """
-    if C.shape[0] == 1 and covariance_form == "joseph":
-        return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
+    m, n = C.shape
+    if covariance_form == "joseph":
+        return (_fast_scalar_covariance(cov, C[0], float(R[0, 0])) if m == 1
+                else _fast_joseph_covariance(cov, C, R, R_factor))
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
-    smax = abs(S).max()
-    if not _FAST_RANGE[0] < smax < _FAST_RANGE[1]:  # also False for NaN
+    if not _FAST_RANGE[0] < abs(S).max() < _FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
         return None
     X, info = dpotrs(L, CP, lower=1)
     gain = freeze(X).T  # (n, m) = P C^T S^-1, a view of a read-only base
-    if covariance_form == "joseph":
-        # Gram form F F^T, F = [(I - K C) L_P, K L_R], as joseph_covariance: PSD to round-off of the result
-        LP, info_p = dpotrf(cov, lower=1, clean=1)
-        LR, info_r = dpotrf(R, lower=1, clean=1)
-        if info_p != 0 or info_r != 0:  # singular P or R: the eigendecomposition factor of the general path
-            return None
-        F = np.concatenate((LP - gain @ (C @ LP), gain @ LR), axis=1)
-        post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
-    else:
-        post_cov = cov - gain @ CP
-        post_cov = 0.5 * (post_cov + post_cov.T)
-    # a non-finite gain makes the posterior covariance non-finite, so one sum covers both
-    if not math.isfinite(post_cov.sum()):
+    post_cov = cov - gain @ CP
+    post_cov = 0.5 * (post_cov + post_cov.T)
+    if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
         return None
-    if covariance_form == "standard":
-        _check_standard_form(post_cov[None])
-    log_norm = 2.0 * float(np.log(L.diagonal()).sum()) + C.shape[0] * _LOG_2PI
+    _check_standard_form(post_cov[None])
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
+
+
+def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
+    r"""The Joseph-form covariance part for m > 1, from the factor :math:`L_P` of the prior covariance.
+
+    With :math:`G = C L_P`: :math:`S = G G^T + R` (a Gram product, exactly symmetric),
+    :math:`K = P C^T S^{-1}` by the Cholesky factor of S, and
+    :math:`P^+ = F F^T`, :math:`F = [L_P - K G,\; K L_R]` as in :func:`joseph_covariance`.
+    """
+    m, n = C.shape
+    LP, info = dpotrf(cov, lower=1, clean=1)
+    if info != 0:  # singular P: the eigendecomposition factor of the general path
+        return None
+    G = C @ LP  # (m, n)
+    S = G @ G.T  # BLAS syrk: symmetric
+    S += R
+    diag = S.diagonal().tolist()
+    # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
+    if not _FAST_RANGE[0] < max(diag) < _FAST_RANGE[1]:  # also False for NaN
+        return None
+    L, info = dpotrf(S, lower=1, clean=1)
+    if info != 0:
+        return None
+    X, info = dpotrs(L, C @ cov, lower=1)
+    gain = freeze(X).T  # (n, m) = P C^T S^-1, a view of a read-only base
+    if R_factor is None:
+        R_factor, info = dpotrf(R, lower=1, clean=1)
+        if info != 0:
+            return None
+    F = np.empty((n, n + m))
+    np.subtract(LP, gain @ G, out=F[:, :n])
+    np.matmul(gain, R_factor, out=F[:, n:])
+    post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
+    if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
+        return None
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
+    return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
+
+
+def _log_det_factor(diag: list) -> float:
+    """log det(L L^T) from the (positive) diagonal of L: one log of the product unless it could under/overflow."""
+    p = math.prod(diag)
+    return 2.0 * math.log(p) if 1e-300 < p < 1e300 else 2.0 * math.fsum(map(math.log, diag))
 
 
 def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
@@ -372,7 +407,7 @@ def check_linearization(meas, linearization) -> None:
 def _fast_y(y, meas) -> np.ndarray:
     """``meas.check_y(y)``, skipped (same value) for a finite float64 vector of the right length."""
     if (type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (meas.dim_meas,)
-            and (math.isfinite(y[0]) if y.shape[0] == 1 else np.isfinite(y).all())):
+            and math.isfinite(y[0] if y.shape[0] == 1 else y.sum())):  # a finite sum: every entry finite
         return y
     return meas.check_y(y)
 
@@ -439,7 +474,7 @@ def _checked_fast_update(prior, meas, y, covariance_form, linearization):
         raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
     if type(meas) is not LinearMeasurement:
         return yv, None
-    return yv, _fast_linear_update(prior.mean, prior.cov, meas.C, meas.R, yv, covariance_form)
+    return yv, _fast_linear_update(prior.mean, prior.cov, meas, yv, covariance_form)
 
 
 def _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params) -> KalmanStep:
@@ -670,41 +705,34 @@ def stack_right(X: np.ndarray, A: np.ndarray) -> np.ndarray:
 def gram(A: np.ndarray) -> np.ndarray:
     """A_k A_k^T for a stack (K, n, q), exactly symmetric.
 
-    For small q a sum of q outer products of columns (elementwise passes), else a stacked matmul
-    (a stack of tiny matrix products costs ~0.1 us per matrix in NumPy, the passes much less).
+    For long stacks of small matrices entry by entry, :math:`G_{ij} = \\sum_l A_{il} A_{jl}` for
+    i <= j, on the stack laid out entries-first (n, q, K), so that every operation runs over K
+    contiguous numbers (a stack of tiny matrix products costs ~0.1 us per matrix in NumPy, and
+    elementwise passes over strided views of the stack cost several times more than over contiguous
+    ones); else a stacked matmul.
     """
-    q = A.shape[-1]
-    if q > 8:
+    K, n, q = A.shape
+    if K < SMALL_STACK or n > SMALL_DIM:
         return A @ np.swapaxes(A, -1, -2)
-    G = A[:, :, None, 0] * A[:, None, :, 0]
-    for j in range(1, q):
-        G += A[:, :, None, j] * A[:, None, :, j]
-    return G
+    At = np.ascontiguousarray(A.transpose(1, 2, 0))  # (n, q, K)
+    G = np.empty((n, n, K))
+    for i in range(n):
+        for j in range(i + 1):
+            G[i, j] = G[j, i] = np.einsum("lk,lk->k", At[i], At[j])
+    return np.ascontiguousarray(G.transpose(2, 0, 1))
 
 
 def small_cholesky(S: np.ndarray) -> np.ndarray:
     r"""Lower Cholesky factors of a stack (K, m, m) by the column recursion (elementwise over the stack).
 
     .. math:: L_{jj} = \sqrt{S_{jj} - \textstyle\sum_{k<j} L_{jk}^2}, \quad
-              L_{ij} = (S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}) / L_{jj} \quad (i > j).
+              L_{ij} = (S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}) / L_{jj} \quad (i > j),
 
-    Call under ``np.errstate(all="ignore")``: where S_k is not positive definite a diagonal entry is
-    NaN or not positive (see :func:`factor_ok`).
+    on the stack laid out entries-first (m, m, K) (see :func:`gram`).  Call under
+    ``np.errstate(all="ignore")``: where S_k is not positive definite a diagonal entry is NaN or not
+    positive (see :func:`factor_ok`).
     """
-    m = S.shape[-1]
-    L = np.zeros_like(S)
-    for j in range(m):
-        d = S[:, j, j]
-        for k in range(j):
-            d = d - L[:, j, k] * L[:, j, k]
-        r = np.sqrt(d)
-        L[:, j, j] = r
-        for i in range(j + 1, m):
-            e = S[:, i, j]
-            for k in range(j):
-                e = e - L[:, i, k] * L[:, j, k]
-            L[:, i, j] = e / r
-    return L
+    return np.ascontiguousarray(_cholesky_t(_entries_first(S)).transpose(2, 0, 1))
 
 
 def factor_ok(L: np.ndarray) -> np.ndarray:
@@ -741,14 +769,25 @@ def stack_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def small_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Z with L_k Z_k = B_k for lower-triangular L (K, m, m) and B (K, m, r): forward substitution."""
-    m = L.shape[-1]
-    Z = np.empty_like(B)
+    """Z with L_k Z_k = B_k for lower-triangular L (K, m, m) and B (K, m, r): forward substitution
+    (entries-first, as :func:`small_cholesky`)."""
+    return np.ascontiguousarray(_forward_t(_entries_first(L), _entries_first(B)).transpose(2, 0, 1))
+
+
+def _entries_first(A: np.ndarray) -> np.ndarray:
+    """A stack (K, p, q) laid out as (p, q, K), contiguous."""
+    return np.ascontiguousarray(A.transpose(1, 2, 0))
+
+
+def _forward_t(Lt: np.ndarray, Bt: np.ndarray) -> np.ndarray:
+    """Forward substitution on entries-first stacks Lt (m, m, K), Bt (m, r, K)."""
+    m = Lt.shape[0]
+    Z = np.empty_like(Bt)
     for j in range(m):
-        e = B[:, j]
+        e = Bt[j]
         for k in range(j):
-            e = e - L[:, j, k, None] * Z[:, k]
-        Z[:, j] = e / L[:, j, j, None]
+            e = e - Lt[j, k] * Z[k]
+        Z[j] = e / Lt[j, j]
     return Z
 
 
@@ -764,13 +803,8 @@ def stack_cho_solve(L: np.ndarray, B: np.ndarray, S: np.ndarray) -> np.ndarray:
     K, m, _ = L.shape
     if not (K >= SMALL_STACK and m <= SMALL_DIM):
         return np.linalg.solve(S, B)
-    X = small_forward(L, B)
-    for j in range(m - 1, -1, -1):
-        e = X[:, j]
-        for k in range(j + 1, m):
-            e = e - L[:, k, j, None] * X[:, k]
-        X[:, j] = e / L[:, j, j, None]
-    return X
+    Lt = _entries_first(L)
+    return np.ascontiguousarray(_back_t(Lt, _forward_t(Lt, _entries_first(B))).transpose(2, 0, 1))
 
 
 def psd_roots(P: np.ndarray) -> np.ndarray:
@@ -784,12 +818,16 @@ def psd_roots(P: np.ndarray) -> np.ndarray:
 def joseph_gram(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R_factor: np.ndarray) -> np.ndarray:
     r"""The Joseph form of :func:`joseph_covariance` for a shared sensor, given :math:`L_R` (one per sensor).
 
-    :math:`F F^T` with :math:`F = [L_{P_k} - K_k (C L_{P_k}),\; K_k L_R]`, as two Gram sums; stacks
-    (K, n, n), (K, n, m), one C (m, n) and :math:`L_R` (m, m).
+    :math:`F F^T` with :math:`F = [L_{P_k} - K_k (C L_{P_k}),\; K_k L_R]`; stacks (K, n, n),
+    (K, n, m), one C (m, n) and :math:`L_R` (m, m).  Stacked products for short stacks, sums of
+    elementwise outer products for long ones (:func:`gram`); exactly symmetric either way.
     """
     LP = psd_roots(covs)
+    K, n, m = gains.shape
+    if K < SMALL_STACK:
+        F = np.concatenate((LP - gains @ (C @ LP), gains @ R_factor), axis=-1)
+        return symmetric_part(F @ np.swapaxes(F, -1, -2))
     CL = stack_right(np.swapaxes(LP, -1, -2), C.T)  # (K, n, m): (C L_P)^T
-    m = C.shape[0]
     if m <= 3:
         AL = LP - gains[:, :, None, 0] * CL[:, None, :, 0]
         for j in range(1, m):
@@ -829,19 +867,96 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
     m = C.shape[0]
     if m == 1:
         return _scalar_covariance_part_batch(covs, C[0], float(R[0, 0]))
+    if K >= SMALL_STACK and max(m, n) <= SMALL_DIM:
+        return _long_covariance_part_batch(covs, C, R, R_factor)
     PCt = stack_right(covs, C.T)  # (K, n, m) = P_k C^T = (C P_k)^T, P_k symmetric
     S = symmetric_part(stack_right(np.swapaxes(PCt, -1, -2), C.T) + R)
-    smax = np.max(np.abs(S), axis=(-2, -1))
-    ok = (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+    L, ok = stack_cholesky(S)
+    # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
+    diag = np.diagonal(S, axis1=-2, axis2=-1)
+    if K and not (_FAST_RANGE[0] < diag.min() and diag.max() < _FAST_RANGE[1]):  # one test where all are benign
+        smax = diag.max(axis=-1)
+        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
     if not ok.all():
         S = np.where(ok[:, None, None], S, np.eye(m))
-    L, pd = stack_cholesky(S)
-    if not pd.all():
-        ok &= pd
-        S = np.where(ok[:, None, None], S, np.eye(m))
+        L = np.where(ok[:, None, None], L, np.eye(m))
     gains = np.swapaxes(stack_cho_solve(L, np.swapaxes(PCt, -1, -2), S), -1, -2)
     log_norm = chol_logdet(L) + m * _LOG_2PI
     return CovariancePartBatch(S, L, log_norm, gains, joseph_gram(covs, gains, C, R_factor), ok)
+
+
+def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
+    """:func:`covariance_part_batch` for a long stack of small matrices, entries-first throughout.
+
+    Every array is laid out (rows, columns, K), so that a product with the shared C is one BLAS call
+    on (n, n K) and every entry of a factor, a solve or the Joseph form's Gram product is one
+    elementwise operation over K contiguous numbers.
+    """
+    K, n, _ = covs.shape
+    m = C.shape[0]
+    Pt = _entries_first(covs)  # (n, n, K)
+    CPt = (C @ Pt.reshape(n, n * K)).reshape(m, n, K)  # (C P_k)_{aj}
+    X = (C @ np.ascontiguousarray(CPt.transpose(1, 0, 2)).reshape(n, m * K)).reshape(m, m, K)  # X_ba = S_ab
+    St = 0.5 * (X + X.transpose(1, 0, 2)) + R[:, :, None]
+    Lt = _cholesky_t(St)
+    diag = np.diagonal(Lt).T  # (m, K)
+    ok = (diag > 0.0).all(axis=0)
+    sdiag = np.diagonal(St).T  # the range that needs no rescaling: max |S_ij| = max_i S_ii for PD S
+    if not (_FAST_RANGE[0] < sdiag.min() and sdiag.max() < _FAST_RANGE[1]):
+        smax = sdiag.max(axis=0)
+        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+    if not ok.all():
+        St[:, :, ~ok] = Lt[:, :, ~ok] = np.eye(m)[:, :, None]
+        diag = np.diagonal(Lt).T
+    gains_t = _back_t(Lt, _forward_t(Lt, CPt)).transpose(1, 0, 2)  # (n, m, K) = (S^-1 C P)^T = P C^T S^-1
+    log_norm = 2.0 * np.log(diag).sum(axis=0) + m * _LOG_2PI
+    LPt = _cholesky_t(Pt)
+    okP = (np.diagonal(LPt) > 0.0).all(axis=1)
+    if not okP.all():  # singular P_k: the eigendecomposition factor
+        LPt[:, :, ~okP] = psd_factor(covs[~okP]).transpose(1, 2, 0)
+    # Joseph form F F^T, F = [L_P - K (C L_P), K L_R] (see joseph_covariance), entries-first
+    CLt = (C @ LPt.reshape(n, n * K)).reshape(m, n, K)
+    Ft = np.empty((n, n + m, K))
+    AL = Ft[:, :n]
+    np.subtract(LPt, gains_t[:, 0, None, :] * CLt[0][None], out=AL)
+    for a in range(1, m):
+        AL -= gains_t[:, a, None, :] * CLt[a][None]
+    Ft[:, n:] = np.einsum("iak,ab->ibk", gains_t, R_factor)
+    post_t = np.empty((n, n, K))
+    for i in range(n):
+        for j in range(i + 1):
+            post_t[i, j] = post_t[j, i] = np.einsum("lk,lk->k", Ft[i], Ft[j])
+    back = lambda A: np.ascontiguousarray(A.transpose(2, 0, 1))  # noqa: E731
+    return CovariancePartBatch(back(St), back(Lt), log_norm, back(gains_t), back(post_t), ok)
+
+
+def _cholesky_t(St: np.ndarray) -> np.ndarray:
+    """The column recursion of :func:`small_cholesky` on an entries-first stack (m, m, K)."""
+    m = St.shape[0]
+    L = np.zeros_like(St)
+    for j in range(m):
+        d = St[j, j]
+        for k in range(j):
+            d = d - L[j, k] * L[j, k]
+        r = np.sqrt(d)
+        L[j, j] = r
+        for i in range(j + 1, m):
+            e = St[i, j]
+            for k in range(j):
+                e = e - L[i, k] * L[j, k]
+            L[i, j] = e / r
+    return L
+
+
+def _back_t(Lt: np.ndarray, Zt: np.ndarray) -> np.ndarray:
+    """Back substitution L_k^T X_k = Z_k on entries-first stacks Lt (m, m, K), Zt (m, r, K) (in place)."""
+    m = Lt.shape[0]
+    for j in range(m - 1, -1, -1):
+        e = Zt[j]
+        for k in range(j + 1, m):
+            e = e - Lt[k, j] * Zt[k]
+        Zt[j] = e / Lt[j, j]
+    return Zt
 
 
 def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:

@@ -441,10 +441,10 @@ def _kalman_trials(means, covs, meas, Yv, measured, groups: _Groups | None = Non
     else:  # the kernel runs on the measured trials only; the others keep their prior
         idx = np.flatnonzero(measured)
         pm, pc, ll = means.copy(), covs.copy(), np.zeros(len(measured))
-        pm[idx], pc[idx], ll[idx], _, sub_ok = _linear_kernel(means[idx], covs[idx], meas, Yv[idx],
-                                                              groups.part(covs, meas, idx))
         ok = np.ones(len(measured), dtype=bool)
-        ok[idx] = sub_ok
+        if len(idx):
+            pm[idx], pc[idx], ll[idx], _, ok[idx] = _linear_kernel(means[idx], covs[idx], meas, Yv[idx],
+                                                                   groups.part(covs, meas, idx))
     for b in np.flatnonzero(~ok):
         step = _retry(int(b), lambda b=b: kalman_step(Gaussian._trusted(means[b], covs[b]), meas, Yv[b]))
         pm[b], pc[b], ll[b] = step.posterior.mean, step.posterior.cov, step.log_likelihood
