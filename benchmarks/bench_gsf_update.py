@@ -2,11 +2,14 @@
 
 Run:  python benchmarks/bench_gsf_update.py
 Needs the ``bench`` extra (``pip install ".[bench]"``: filterpy, pyest).
-Prints a Markdown table of median times per update and the speed-up ratios.
+Prints a Markdown table of median times per update and the speed-up ratios (the median of
+interleaved per-round ratios; BLAS pinned to one thread).  The sensor measures the full state
+(m = n), as in the paper's example.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -57,30 +60,44 @@ def _pyest_update(w, means, covs, C, R, y):
     return lambda: upd.update(prior, y)
 
 
+def _interleaved_ratio(ours, peer, rounds: int = 7) -> tuple[float, float, float]:
+    """Median times of ``ours`` and ``peer`` and the median of their per-round ratios (peer / ours)."""
+    a, b = [], []
+    for _ in range(rounds):  # interleaved: a change of machine speed hits both sides of a ratio
+        a.append(median_seconds(ours, repeats=5))
+        b.append(median_seconds(peer, repeats=5))
+    a, b = np.array(a), np.array(b)
+    return float(np.median(a)), float(np.median(b)), float(np.median(b / a))
+
+
 def main() -> None:
+    from threadpoolctl import threadpool_limits
+
     rng = np.random.default_rng(0)
     rows = []
-    for n in (2, 6):
-        for M in (1, 10, 100):
-            w, means, covs, C, R, y = _instance(M, n, rng)
-            prior, meas = we.GaussianMixture(w, means, covs), we.LinearMeasurement(C, R)
-            ours = median_seconds(lambda: we.gsf_update(prior, meas, y))
-            fp_run = _filterpy_loop(w, means, covs, C, R, y)
-            # cross-check before timing: the three implementations agree
-            np.testing.assert_allclose(fp_run()[1], we.gsf_update(prior, meas, y).means, rtol=1e-9, atol=1e-12)
-            fp = median_seconds(fp_run)
-            try:
-                pe_run = _pyest_update(w, means, covs, C, R, y)
-                np.testing.assert_allclose(pe_run().m, we.gsf_update(prior, meas, y).means, rtol=1e-9, atol=1e-12)
-                pe = median_seconds(pe_run)
-                pe_cells = [f"{pe * 1e6:.0f}", f"{pe / ours:.1f}x"]
-            except ImportError:
-                pe_cells = ["not installed", "-"]
-            rows.append([M, n, f"{ours * 1e6:.1f}", f"{fp * 1e6:.0f}", f"{fp / ours:.1f}x", *pe_cells])
-    print(f"Machine: {machine_line()}")
+    with threadpool_limits(1):
+        for n in (2, 6):
+            for M in (1, 10, 100):
+                w, means, covs, C, R, y = _instance(M, n, rng)
+                prior, meas = we.GaussianMixture(w, means, covs), we.LinearMeasurement(C, R)
+                ours = lambda: we.gsf_update(prior, meas, y)  # noqa: E731
+                fp_run = _filterpy_loop(w, means, covs, C, R, y)
+                # cross-check before timing: the three implementations agree
+                np.testing.assert_allclose(fp_run()[1], ours().means, rtol=1e-9, atol=1e-12)
+                t_ours, fp, ratio = _interleaved_ratio(ours, fp_run)
+                try:
+                    pe_run = _pyest_update(w, means, covs, C, R, y)
+                    np.testing.assert_allclose(pe_run().m, ours().means, rtol=1e-9, atol=1e-12)
+                    _, pe, pe_ratio = _interleaved_ratio(ours, pe_run, rounds=3)
+                    pe_cells = [f"{pe * 1e6:.0f}", f"{pe_ratio:.1f}x"]
+                except ImportError:
+                    pe_cells = ["not installed", "-"]
+                rows.append([M, n, n, f"{t_ours * 1e6:.1f}", f"{fp * 1e6:.0f}", f"{ratio:.1f}x", *pe_cells])
+    load = os.getloadavg()
+    print(f"Machine: {machine_line()}; BLAS 1 thread; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print_table(
-        ["M", "n", "gsf_update (us)", "FilterPy loop (us)", "speed-up vs FilterPy", "pyest GmkfUpdate (us)",
-         "speed-up vs pyest"],
+        ["M", "n", "sensor dim m", "gsf_update (us)", "FilterPy loop (us)", "speed-up vs FilterPy",
+         "pyest GmkfUpdate (us)", "speed-up vs pyest"],
         rows,
     )
 

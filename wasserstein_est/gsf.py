@@ -25,7 +25,11 @@ instead of as a difference of two huge quadratic forms: at 1e8 sigma from two
 equally likely components the weights equal the prior's to ~1e-8 (the
 cancelling form gave [.269, .731] for [.3, .7]).  Limit: the distance to the
 nearest component must stay within float64, :math:`|y - Cx|/\sigma \lesssim 10^{154}`;
-beyond it the update raises ``ValueError`` naming ``y``.
+beyond it the update raises ``ValueError`` naming ``y``.  That guarded path costs a dozen array
+calls more than the update, so it runs only for a measurement farther than :data:`FAR_SIGMA`
+standard deviations from every component (or data outside the kernels' benign range, or a
+nonlinear sensor); nearer, a linear sensor's update runs on the batched kernels of
+:mod:`wasserstein_est.kalman` (equal to the guarded path to round-off).
 """
 
 from __future__ import annotations
@@ -41,8 +45,10 @@ from .measurement import LinearMeasurement
 from .nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
 #: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
-#: distance) from every component is updated by :func:`gsf_step`, whose relative Mahalanobis distances
-#: keep the weights accurate there (the batched paths use plain distances, exact only nearer).
+#: distance) from every component is updated by :func:`~wasserstein_est.kalman.linear_update_batch`,
+#: whose relative Mahalanobis distances keep the weights accurate there; nearer, the batched kernels
+#: (:func:`~wasserstein_est.kalman.fast_linear_update_batch`, the trials, :func:`gsf_update_batch`) use
+#: plain distances, whose differences then carry errors of at most ~eps * FAR_SIGMA**2 ~ 2e-10.
 FAR_SIGMA = 1e3
 
 

@@ -15,7 +15,15 @@ form :math:`(I - HC) P (I - HC)^T + H R H^T`, which :func:`gain_update`
 computes (nGSF's gains are not Kalman gains).
 
 The kernels work on stacks of components ``(M, n)``, ``(M, n, n)`` so that
-the Gaussian-sum update is the same code without a Python loop.
+the Gaussian-sum update is the same code without a Python loop.  Two sets of
+them: :func:`linear_update_batch`, with every guard (rescaling, relative
+Mahalanobis distances for far measurements, per-component sensors), and the
+unguarded batched kernels at the end of the module (:func:`covariance_part_batch`,
+:func:`mean_part_batch`, :func:`fast_linear_update_batch`), which mark what they
+cannot take so that the callers send it to the guarded one.  For long stacks of
+small matrices those factor and solve by closed-form column recursions on the
+stack laid out entries-first (each entry of a factor one elementwise operation
+over the stack), since NumPy's stacked LAPACK calls cost ~0.1 us per matrix.
 """
 
 from __future__ import annotations

@@ -26,7 +26,16 @@ raises its documented error, prefixed with ``trial b:``.  So the batched
 results equal the per-trial loop to round-off.
 
 A row of measurements that is all NaN is a missing measurement (prediction
-only) for that trial, as in :func:`~wasserstein_est.filtering.run_filter`.
+only) for that trial, as in :func:`~wasserstein_est.filtering.run_filter`; the
+update then runs on the measured trials only.
+
+Sharing.  The covariance part of the update (gains, innovation and posterior
+covariances) does not see the data, so trials whose covariances are equal bit
+for bit share it: trials from one prior form one group, a missing measurement
+splits a group into the trials with and without one (``_Groups``), and the
+part is computed once per group.  The kernels are those of
+:mod:`wasserstein_est.kalman` (:func:`~wasserstein_est.kalman.covariance_part_batch`):
+closed-form factors and solves, entries-first, for long stacks of small matrices.
 """
 
 from __future__ import annotations
