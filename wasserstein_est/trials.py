@@ -309,15 +309,17 @@ class _Groups:
     recursion's floating-point fixed point) it is reused, bit for bit.
     """
 
-    def __init__(self, covs: np.ndarray, period: int):
+    def __init__(self, covs: np.ndarray, period: int, *, find: bool = False):
         B = covs.shape[0] // period
         bits = _trial_bits(covs, period)
         self.period = period
         self.last_bits = self.last_part = None
         if (bits == bits[:1]).all():  # one prior for all trials, as GaussianTrials.repeat gives
             self._renumber(np.zeros(B, dtype=np.intp))
-        else:
+        elif find:  # groups of equal covariances by sorting the rows of bits (once per run)
             self._renumber(np.unique(bits, axis=0, return_inverse=True)[1])
+        else:  # a single update: not worth the sort
+            self._renumber(np.arange(B))
 
     def part(self, covs: np.ndarray, meas, trials: np.ndarray | None) -> CovariancePartBatch:
         """The covariance part of the components of ``trials`` (trial indices; None: all)."""
@@ -639,7 +641,7 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         W, CM, CC = np.empty((B, T, Mc)), np.empty((B, T, Mc, n)), np.empty((B, T, Mc, n, n))
     w = belief.weights if mix else None
     x, P = belief.means, belief.covs
-    groups = _Groups(P.reshape(-1, n, n), belief.n_components if mix else 1)  # trials sharing covariances
+    groups = _Groups(P.reshape(-1, n, n), belief.n_components if mix else 1, find=True)  # trials sharing covariances
     for k in range(T):
         if not update_first:
             x, P = _predict_arrays(x, P, dynamics)
