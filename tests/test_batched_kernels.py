@@ -130,9 +130,12 @@ def test_trials_share_the_covariance_part_by_groups_with_missing_rows(monkeypatc
     ys[missing] = np.nan
     gt = we.GaussianTrials.repeat(we.Gaussian(np.zeros(4), np.eye(4)), B)
     run = we.run_filter_trials(gt, dyn, meas, ys)
-    # the groups: trials with the same missing pattern so far have the same covariance
-    expected = [len({tuple(missing[b, :k]) for b in range(B) if not missing[b, k]}) for k in range(T)]
-    assert sizes == expected and expected[0] == 1 and expected[-1] > kalman.SMALL_STACK  # long stacks too
+    # the groups: trials with the same missing pattern so far have the same covariance, until the groups
+    # are more than half the trials (then every trial is its own)
+    patterns = [len({tuple(missing[b, :k + 1]) for b in range(B)}) for k in range(T)]
+    expected = [int((~missing[:, k]).sum()) if any(p > B // 2 for p in patterns[:k])
+                else len({tuple(missing[b, :k]) for b in range(B) if not missing[b, k]}) for k in range(T)]
+    assert sizes == expected and expected[0] == 1 and 1 < expected[6] < B // 2 and expected[-1] > kalman.SMALL_STACK
     for b in range(B):
         ref = we.run_filter(gt.trial(b), dyn, meas, ys[b])
         np.testing.assert_allclose(run.means[b], ref.means, rtol=0, atol=1e-12)

@@ -859,6 +859,12 @@ class CovariancePartBatch(NamedTuple):
         """The part of the components ``index`` (an integer array; repeats allowed)."""
         return CovariancePartBatch(*(a[index] for a in self))
 
+    def repeat(self, count: int) -> "CovariancePartBatch":
+        """The part of ``count`` copies of the whole stack, one after the other (read-only views for K = 1)."""
+        if len(self.ok) == 1:
+            return CovariancePartBatch(*(np.broadcast_to(a, (count, *a.shape[1:])) for a in self))
+        return CovariancePartBatch(*(np.tile(a, (count,) + (1,) * (a.ndim - 1)) for a in self))
+
 
 def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_factor: np.ndarray
                           ) -> CovariancePartBatch:

@@ -301,7 +301,8 @@ class _Groups:
     group's part is reused, its members' covariances are compared bit for bit with the group's
     first member, and any member that differs leaves the group, so the sharing never assumes what
     it has not checked.  A ``period`` of M counts the M components of a mixture trial as one
-    covariance of the group.  Once every trial is its own group, nothing is tracked.
+    covariance of the group.  Once every trial is its own group (or the groups are more than half
+    the trials), nothing is tracked.
 
     The shared numbers equal those of computing every trial to round-off (a product on a stack of
     one group may round differently from one on the whole stack).  The last computed part is also
@@ -328,6 +329,8 @@ class _Groups:
             return self._compute(flat, meas)
         sel = np.arange(self.labels.shape[0]) if trials is None else trials
         bits = _trial_bits(flat, self.period)
+        if self.n_groups == 1 and (bits == bits[:1]).all():  # one group, as trials from one prior start
+            return self._compute(flat[:self.period], meas).repeat(len(sel))
         first, inverse = self._groups_of(sel)
         same = (bits == bits[first][inverse]).all(axis=1)
         if not same.all():  # a member whose covariances differ from its group's first: its own group
@@ -359,9 +362,16 @@ class _Groups:
         return part
 
     def split(self, measured: np.ndarray) -> None:
-        """After a step: trials of a group with and without a measurement now differ."""
-        if self.n_groups < self.labels.shape[0] and measured.any() and not measured.all():
+        """After a step: trials of a group with and without a measurement now differ.
+
+        Once the groups are more than half the trials, sharing no longer pays for its bookkeeping:
+        every trial becomes its own group (and stays so).
+        """
+        B = self.labels.shape[0]
+        if self.n_groups < B and measured.any() and not measured.all():
             self._renumber(2 * self.labels + measured)
+            if self.n_groups > B // 2:
+                self._renumber(np.arange(B))
 
 
 def _trial_bits(covs: np.ndarray, period: int) -> np.ndarray:
