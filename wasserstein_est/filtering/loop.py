@@ -665,7 +665,7 @@ def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                 if parts is not None and key in parts:
                     part = parts[key]
                 else:
-                    part = _fast_covariance_part(prior.cov, C, R, covariance_form)
+                    part = _fast_covariance_part(prior.cov, C, R, covariance_form, meas.R_factor)
                     if parts is not None and len(parts) < _REUSE_LIMIT:
                         parts[key] = part
                 moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)

@@ -25,7 +25,11 @@ instead of as a difference of two huge quadratic forms: at 1e8 sigma from two
 equally likely components the weights equal the prior's to ~1e-8 (the
 cancelling form gave [.269, .731] for [.3, .7]).  Limit: the distance to the
 nearest component must stay within float64, :math:`|y - Cx|/\sigma \lesssim 10^{154}`;
-beyond it the update raises ``ValueError`` naming ``y``.
+beyond it the update raises ``ValueError`` naming ``y``.  That guarded path costs a dozen array
+calls more than the update, so it runs only for a measurement farther than :data:`FAR_SIGMA`
+standard deviations from every component (or data outside the kernels' benign range, or a
+nonlinear sensor); nearer, a linear sensor's update runs on the batched kernels of
+:mod:`wasserstein_est.kalman` (equal to the guarded path to round-off).
 """
 
 from __future__ import annotations
@@ -35,13 +39,16 @@ from dataclasses import dataclass
 import numpy as np
 from ..types.gaussian import Gaussian, GaussianMixture
 from .._validation import as_measurement_batch
-from .kalman import CovarianceForm, LinearUpdateBatch, check_linearization, linear_update_batch, measurement_batch
+from .kalman import (CovarianceForm, LinearUpdateBatch, _fast_y, check_linearization, fast_linear_update_batch,
+                     linear_update_batch, measurement_batch)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
 #: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
-#: distance) from every component is updated by :func:`gsf_step`, whose relative Mahalanobis distances
-#: keep the weights accurate there (the batched paths use plain distances, exact only nearer).
+#: distance) from every component is updated by :func:`~wasserstein_est.kalman.linear_update_batch`,
+#: whose relative Mahalanobis distances keep the weights accurate there; nearer, the batched kernels
+#: (:func:`~wasserstein_est.kalman.fast_linear_update_batch`, the trials, :func:`gsf_update_batch`) use
+#: plain distances, whose differences then carry errors of at most ~eps * FAR_SIGMA**2 ~ 2e-10.
 FAR_SIGMA = 1e3
 
 
@@ -118,24 +125,25 @@ def gsf_step(
     """
     _check_mixture_pair(prior_mixture, meas)
     check_linearization(meas, linearization)
-    yv = meas.check_y(y)
-    C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization, unscented_params)
-    b = linear_update_batch(
-        prior_mixture.means,
-        prior_mixture.covs,
-        C,
-        R,
-        yv,
-        covariance_form=covariance_form,
-        offsets=offsets,
-        residual=innovation_residual(meas),
-    )
+    yv = _fast_y(y, meas)
+    b = None
+    if type(meas) is LinearMeasurement and covariance_form == "joseph":  # the batched kernels, unguarded
+        C, R = meas.C, meas.R
+        b = fast_linear_update_batch(prior_mixture.means, prior_mixture.covs, meas, yv, FAR_SIGMA**2)
+    fast = b is not None
+    if not fast:  # a nonlinear sensor, or data outside the kernels' range: the guarded update
+        C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization,
+                                         unscented_params)
+        b = linear_update_batch(prior_mixture.means, prior_mixture.covs, C, R, yv,
+                                covariance_form=covariance_form, offsets=offsets,
+                                residual=innovation_residual(meas))
     # weights from the log-likelihoods relative to the nearest component (see linear_update_batch):
     # a measurement 1e8 sigma away still gives the weights to ~1e-8, not to exp(+-1)
     logw, lse = bayes_log_weights(prior_mixture.weights, b.relative_log_likelihoods)
     w = np.exp(logw)
     w /= w.sum()  # exact normalization of the float weights; logw already normalized
-    post = GaussianMixture._trusted(w, b.means, b.covs)
+    # the kernels' results are checked finite; the guarded update's are checked here
+    post = GaussianMixture._wrap(w, b.means, b.covs) if fast else GaussianMixture._trusted(w, b.means, b.covs)
     return GSFStep(post, b.gains, logw, lse + b.log_likelihood_offset, b, C, R)
 
 

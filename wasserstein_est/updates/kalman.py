@@ -15,7 +15,15 @@ form :math:`(I - HC) P (I - HC)^T + H R H^T`, which :func:`gain_update`
 computes (nGSF's gains are not Kalman gains).
 
 The kernels work on stacks of components ``(M, n)``, ``(M, n, n)`` so that
-the Gaussian-sum update is the same code without a Python loop.
+the Gaussian-sum update is the same code without a Python loop.  Two sets of
+them: :func:`linear_update_batch`, with every guard (rescaling, relative
+Mahalanobis distances for far measurements, per-component sensors), and the
+unguarded batched kernels at the end of the module (:func:`covariance_part_batch`,
+:func:`mean_part_batch`, :func:`fast_linear_update_batch`), which mark what they
+cannot take so that the callers send it to the guarded one.  For long stacks of
+small matrices those factor and solve by closed-form column recursions on the
+stack laid out entries-first (each entry of a factor one elementwise operation
+over the stack), since NumPy's stacked LAPACK calls cost ~0.1 us per matrix.
 """
 
 from __future__ import annotations
@@ -220,7 +228,7 @@ def linear_update_batch(
 _FAST_RANGE = (1e-140, 1e140)
 
 
-def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
+def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: str = "joseph"):
     r"""Kalman update of one Gaussian on validated arrays with LAPACK ``potrf``/``potrs``, or None.
 
     Returns ``(post_mean, post_cov, gain, innovation, S, log_likelihood)``
@@ -231,8 +239,9 @@ def _fast_linear_update(mean, cov, C, R, y, covariance_form: str = "joseph"):
     reach test is void.
     It is :func:`_fast_covariance_part` followed by :func:`_fast_mean_part`.
     """
+    C = meas.C
     with np.errstate(all="ignore"):
-        part = _fast_covariance_part(cov, C, R, covariance_form)
+        part = _fast_covariance_part(cov, C, meas.R, covariance_form, meas.R_factor)
         moved = None if part is None else _fast_mean_part(mean, y, C, part)
     if moved is None:
         return None
@@ -258,43 +267,77 @@ class _CovariancePart(NamedTuple):
     log_norm: float  #: log det S + m log(2 pi)
 
 
-def _fast_covariance_part(cov, C, R, covariance_form: str) -> _CovariancePart | None:
+def _fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
-    Call under ``np.errstate(all="ignore")`` (a non-finite intermediate
-    makes it decline; an underflow to zero is harmless).
+    ``R_factor`` is :attr:`LinearMeasurement.R_factor` (factored once per sensor; factored here when
+    None).  Call under ``np.errstate(all="ignore")`` (a non-finite intermediate makes it decline; an
+    underflow to zero is harmless).
     """
-    if C.shape[0] == 1 and covariance_form == "joseph":
-        return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
+    m, n = C.shape
+    if covariance_form == "joseph":
+        return (_fast_scalar_covariance(cov, C[0], float(R[0, 0])) if m == 1
+                else _fast_joseph_covariance(cov, C, R, R_factor))
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
-    smax = abs(S).max()
-    if not _FAST_RANGE[0] < smax < _FAST_RANGE[1]:  # also False for NaN
+    if not _FAST_RANGE[0] < abs(S).max() < _FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
         return None
     X, info = dpotrs(L, CP, lower=1)
     gain = freeze(X).T  # (n, m) = P C^T S^-1, a view of a read-only base
-    if covariance_form == "joseph":
-        # Gram form F F^T, F = [(I - K C) L_P, K L_R], as joseph_covariance: PSD to round-off of the result
-        LP, info_p = dpotrf(cov, lower=1, clean=1)
-        LR, info_r = dpotrf(R, lower=1, clean=1)
-        if info_p != 0 or info_r != 0:  # singular P or R: the eigendecomposition factor of the general path
-            return None
-        F = np.concatenate((LP - gain @ (C @ LP), gain @ LR), axis=1)
-        post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
-    else:
-        post_cov = cov - gain @ CP
-        post_cov = 0.5 * (post_cov + post_cov.T)
-    # a non-finite gain makes the posterior covariance non-finite, so one sum covers both
-    if not math.isfinite(post_cov.sum()):
+    post_cov = cov - gain @ CP
+    post_cov = 0.5 * (post_cov + post_cov.T)
+    if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
         return None
-    if covariance_form == "standard":
-        _check_standard_form(post_cov[None])
-    log_norm = 2.0 * float(np.log(L.diagonal()).sum()) + C.shape[0] * _LOG_2PI
+    _check_standard_form(post_cov[None])
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
+
+
+def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
+    r"""The Joseph-form covariance part for m > 1, from the factor :math:`L_P` of the prior covariance.
+
+    With :math:`G = C L_P`: :math:`S = G G^T + R` (a Gram product, exactly symmetric),
+    :math:`K = P C^T S^{-1}` by the Cholesky factor of S, and
+    :math:`P^+ = F F^T`, :math:`F = [L_P - K G,\; K L_R]` as in :func:`joseph_covariance`.
+    """
+    m, n = C.shape
+    LP, info = dpotrf(cov, lower=1, clean=1)
+    if info != 0:  # singular P: the eigendecomposition factor of the general path
+        return None
+    G = C @ LP  # (m, n)
+    S = G @ G.T  # BLAS syrk: symmetric
+    S += R
+    diag = S.diagonal().tolist()
+    # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
+    if not _FAST_RANGE[0] < max(diag) < _FAST_RANGE[1]:  # also False for NaN
+        return None
+    L, info = dpotrf(S, lower=1, clean=1)
+    if info != 0:
+        return None
+    X, info = dpotrs(L, C @ cov, lower=1)
+    gain = freeze(X).T  # (n, m) = P C^T S^-1, a view of a read-only base
+    if R_factor is None:
+        R_factor, info = dpotrf(R, lower=1, clean=1)
+        if info != 0:
+            return None
+    F = np.empty((n, n + m))
+    np.subtract(LP, gain @ G, out=F[:, :n])
+    np.matmul(gain, R_factor, out=F[:, n:])
+    post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
+    if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
+        return None
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
+    return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
+
+
+def _log_det_factor(diag: list) -> float:
+    """log det(L L^T) from the (positive) diagonal of L: one log of the product unless it could under/overflow."""
+    p = math.prod(diag)
+    return 2.0 * math.log(p) if 1e-300 < p < 1e300 else 2.0 * math.fsum(map(math.log, diag))
 
 
 def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
@@ -374,7 +417,7 @@ def check_linearization(meas, linearization) -> None:
 def _fast_y(y, meas) -> np.ndarray:
     """``meas.check_y(y)``, skipped (same value) for a finite float64 vector of the right length."""
     if (type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (meas.dim_meas,)
-            and (math.isfinite(y[0]) if y.shape[0] == 1 else np.isfinite(y).all())):
+            and math.isfinite(y[0] if y.shape[0] == 1 else y.sum())):  # a finite sum: every entry finite
         return y
     return meas.check_y(y)
 
@@ -443,7 +486,7 @@ def _checked_fast_update(prior, meas, y, covariance_form, linearization):
         raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
     if type(meas) is not LinearMeasurement:
         return yv, None
-    return yv, _fast_linear_update(prior.mean, prior.cov, meas.C, meas.R, yv, covariance_form)
+    return yv, _fast_linear_update(prior.mean, prior.cov, meas, yv, covariance_form)
 
 
 def _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params) -> KalmanStep:
@@ -889,3 +932,347 @@ def _diffuse_predicted(b, dyn, u):
     return out
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Batched kernels on stacks of K components (the GSF's M components, the trials' B x M): validated arrays
+# in, no guards; every result comes with a mask ``ok`` of the components inside the benign range, and the
+# callers send the others through :func:`linear_update_batch` (which raises or returns its guarded result).
+# ---------------------------------------------------------------------------------------------------------
+
+#: Stacks of at least SMALL_STACK matrices of size up to SMALL_DIM are factored and solved by closed-form
+#: column recursions on the stack's entries (a few elementwise NumPy calls per entry) instead of one LAPACK
+#: call per matrix (NumPy's stacked ``cholesky`` / ``solve`` cost ~0.1-0.3 us of fixed overhead per matrix,
+#: so they win on short stacks and lose on long ones).
+SMALL_DIM, SMALL_STACK = 6, 48
+
+
+def stack_right(X: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """X_k A for a stack X (K, p, q) and one A (q, r), as one BLAS product (K p, q) x (q, r)."""
+    K, p, q = X.shape
+    return (np.ascontiguousarray(X).reshape(K * p, q) @ A).reshape(K, p, A.shape[1])
+
+
+def gram(A: np.ndarray) -> np.ndarray:
+    """A_k A_k^T for a stack (K, n, q), exactly symmetric.
+
+    For long stacks of small matrices entry by entry, :math:`G_{ij} = \\sum_l A_{il} A_{jl}` for
+    i <= j, on the stack laid out entries-first (n, q, K), so that every operation runs over K
+    contiguous numbers (a stack of tiny matrix products costs ~0.1 us per matrix in NumPy, and
+    elementwise passes over strided views of the stack cost several times more than over contiguous
+    ones); else a stacked matmul.
+    """
+    K, n, q = A.shape
+    if K < SMALL_STACK or n > SMALL_DIM:
+        return A @ np.swapaxes(A, -1, -2)
+    At = np.ascontiguousarray(A.transpose(1, 2, 0))  # (n, q, K)
+    G = np.empty((n, n, K))
+    for i in range(n):
+        for j in range(i + 1):
+            G[i, j] = G[j, i] = np.einsum("lk,lk->k", At[i], At[j])
+    return np.ascontiguousarray(G.transpose(2, 0, 1))
+
+
+def small_cholesky(S: np.ndarray) -> np.ndarray:
+    r"""Lower Cholesky factors of a stack (K, m, m) by the column recursion (elementwise over the stack).
+
+    .. math:: L_{jj} = \sqrt{S_{jj} - \textstyle\sum_{k<j} L_{jk}^2}, \quad
+              L_{ij} = (S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}) / L_{jj} \quad (i > j),
+
+    on the stack laid out entries-first (m, m, K) (see :func:`gram`).  Call under
+    ``np.errstate(all="ignore")``: where S_k is not positive definite a diagonal entry is NaN or not
+    positive (see :func:`factor_ok`).
+    """
+    return np.ascontiguousarray(_cholesky_t(_entries_first(S)).transpose(2, 0, 1))
+
+
+def factor_ok(L: np.ndarray) -> np.ndarray:
+    """(K,) bool: the factors whose diagonal is positive (the matrix was numerically positive definite)."""
+    return (np.diagonal(L, axis1=-2, axis2=-1) > 0.0).all(axis=-1)
+
+
+def stack_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower Cholesky factors of a stack (K, m, m) and the mask of the positive definite ones.
+
+    The column recursion (:func:`small_cholesky`) for long stacks of small matrices, else LAPACK
+    (failing matrices found one by one); a failed factor is the identity.  Call under
+    ``np.errstate(all="ignore")``.
+    """
+    K, m, _ = S.shape
+    if K >= SMALL_STACK and m <= SMALL_DIM:
+        L = small_cholesky(S)
+        ok = factor_ok(L)
+    else:
+        ok = np.ones(K, dtype=bool)
+        try:
+            return np.linalg.cholesky(S), ok
+        except np.linalg.LinAlgError:
+            L = np.empty_like(S)
+            for k in range(K):  # one by one: an eigenvalue test can pass where Cholesky fails
+                try:
+                    L[k] = np.linalg.cholesky(S[k])
+                except np.linalg.LinAlgError:
+                    ok[k], L[k] = False, np.eye(m)
+            return L, ok
+    if not ok.all():
+        L = np.where(ok[:, None, None], L, np.eye(m))
+    return L, ok
+
+
+def small_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Z with L_k Z_k = B_k for lower-triangular L (K, m, m) and B (K, m, r): forward substitution
+    (entries-first, as :func:`small_cholesky`)."""
+    return np.ascontiguousarray(_forward_t(_entries_first(L), _entries_first(B)).transpose(2, 0, 1))
+
+
+def _entries_first(A: np.ndarray) -> np.ndarray:
+    """A stack (K, p, q) laid out as (p, q, K), contiguous."""
+    return np.ascontiguousarray(A.transpose(1, 2, 0))
+
+
+def _forward_t(Lt: np.ndarray, Bt: np.ndarray) -> np.ndarray:
+    """Forward substitution on entries-first stacks Lt (m, m, K), Bt (m, r, K)."""
+    m = Lt.shape[0]
+    Z = np.empty_like(Bt)
+    for j in range(m):
+        e = Bt[j]
+        for k in range(j):
+            e = e - Lt[j, k] * Z[k]
+        Z[j] = e / Lt[j, j]
+    return Z
+
+
+def stack_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Z with L_k Z_k = B_k (L lower triangular): :func:`small_forward` or LAPACK, as :func:`stack_cholesky`."""
+    K, m, _ = L.shape
+    return small_forward(L, B) if K >= SMALL_STACK and m <= SMALL_DIM else np.linalg.solve(L, B)
+
+
+def stack_cho_solve(L: np.ndarray, B: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """X with S_k X_k = B_k given the Cholesky factors L_k of S_k: forward and back substitution on the
+    factors for long stacks of small matrices, else one LAPACK solve with S (cheaper than two)."""
+    K, m, _ = L.shape
+    if not (K >= SMALL_STACK and m <= SMALL_DIM):
+        return np.linalg.solve(S, B)
+    Lt = _entries_first(L)
+    return np.ascontiguousarray(_back_t(Lt, _forward_t(Lt, _entries_first(B))).transpose(2, 0, 1))
+
+
+def psd_roots(P: np.ndarray) -> np.ndarray:
+    """Factors L_k L_k^T = P_k of a stack: Cholesky, with the eigendecomposition factor where P_k is singular."""
+    L, ok = stack_cholesky(P)
+    if not ok.all():
+        L[~ok] = psd_factor(P[~ok])
+    return L
+
+
+def joseph_gram(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R_factor: np.ndarray) -> np.ndarray:
+    r"""The Joseph form of :func:`joseph_covariance` for a shared sensor, given :math:`L_R` (one per sensor).
+
+    :math:`F F^T` with :math:`F = [L_{P_k} - K_k (C L_{P_k}),\; K_k L_R]`; stacks (K, n, n),
+    (K, n, m), one C (m, n) and :math:`L_R` (m, m).  Stacked products for short stacks, sums of
+    elementwise outer products for long ones (:func:`gram`); exactly symmetric either way.
+    """
+    LP = psd_roots(covs)
+    K, n, m = gains.shape
+    if K < SMALL_STACK:
+        F = np.concatenate((LP - gains @ (C @ LP), gains @ R_factor), axis=-1)
+        return symmetric_part(F @ np.swapaxes(F, -1, -2))
+    CL = stack_right(np.swapaxes(LP, -1, -2), C.T)  # (K, n, m): (C L_P)^T
+    if m <= 3:
+        AL = LP - gains[:, :, None, 0] * CL[:, None, :, 0]
+        for j in range(1, m):
+            AL -= gains[:, :, None, j] * CL[:, None, :, j]
+    else:
+        AL = LP - gains @ np.swapaxes(CL, -1, -2)
+    return gram(AL) + gram(stack_right(gains, R_factor))
+
+
+class CovariancePartBatch(NamedTuple):
+    """The data-free part of the batched Kalman update of K components (constant sensor)."""
+
+    S: np.ndarray  #: S_k = C P_k C^T + R (K, m, m)
+    chol: np.ndarray  #: lower Cholesky factors of S_k (K, m, m); for m = 1 S_k itself (K,)
+    log_norm: np.ndarray  #: log det S_k + m log(2 pi), (K,)
+    gains: np.ndarray  #: K_k (K, n, m); for m = 1 (K, n)
+    post_covs: np.ndarray  #: Joseph-form posterior covariances (K, n, n)
+    ok: np.ndarray  #: (K,) bool: S_k positive definite and inside the range that needs no rescaling
+
+    def take(self, index: np.ndarray) -> "CovariancePartBatch":
+        """The part of the components ``index`` (an integer array; repeats allowed)."""
+        return CovariancePartBatch(*(a[index] for a in self))
+
+    def repeat(self, count: int) -> "CovariancePartBatch":
+        """The part of ``count`` copies of the whole stack, one after the other (read-only views for K = 1)."""
+        if len(self.ok) == 1:
+            return CovariancePartBatch(*(np.broadcast_to(a, (count, *a.shape[1:])) for a in self))
+        return CovariancePartBatch(*(np.tile(a, (count,) + (1,) * (a.ndim - 1)) for a in self))
+
+
+def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_factor: np.ndarray
+                          ) -> CovariancePartBatch:
+    r"""Gains, innovation and posterior covariances of K components, batched, no data (Joseph form).
+
+    .. math:: S_k = C P_k C^T + R, \quad K_k = P_k C^T S_k^{-1}, \quad
+              P_k^+ = (I - K_k C) P_k (I - K_k C)^T + K_k R K_k^T,
+
+    with the factors of :func:`stack_cholesky` (closed-form column recursions for long stacks of
+    small matrices, LAPACK otherwise; the scalar formulas for m = 1).  Call under ``np.errstate(all="ignore")``; the
+    components outside the kernel's range have ``ok`` False (their numbers are not to be used).
+    """
+    K, n = covs.shape[:2]
+    m = C.shape[0]
+    if m == 1:
+        return _scalar_covariance_part_batch(covs, C[0], float(R[0, 0]))
+    if K >= SMALL_STACK and max(m, n) <= SMALL_DIM:
+        return _long_covariance_part_batch(covs, C, R, R_factor)
+    PCt = stack_right(covs, C.T)  # (K, n, m) = P_k C^T = (C P_k)^T, P_k symmetric
+    S = symmetric_part(stack_right(np.swapaxes(PCt, -1, -2), C.T) + R)
+    L, ok = stack_cholesky(S)
+    # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
+    diag = np.diagonal(S, axis1=-2, axis2=-1)
+    if K and not (_FAST_RANGE[0] < diag.min() and diag.max() < _FAST_RANGE[1]):  # one test where all are benign
+        smax = diag.max(axis=-1)
+        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+    if not ok.all():
+        S = np.where(ok[:, None, None], S, np.eye(m))
+        L = np.where(ok[:, None, None], L, np.eye(m))
+    gains = np.swapaxes(stack_cho_solve(L, np.swapaxes(PCt, -1, -2), S), -1, -2)
+    log_norm = chol_logdet(L) + m * _LOG_2PI
+    return CovariancePartBatch(S, L, log_norm, gains, joseph_gram(covs, gains, C, R_factor), ok)
+
+
+def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
+    """:func:`covariance_part_batch` for a long stack of small matrices, entries-first throughout.
+
+    Every array is laid out (rows, columns, K), so that a product with the shared C is one BLAS call
+    on (n, n K) and every entry of a factor, a solve or the Joseph form's Gram product is one
+    elementwise operation over K contiguous numbers.
+    """
+    K, n, _ = covs.shape
+    m = C.shape[0]
+    Pt = _entries_first(covs)  # (n, n, K)
+    CPt = (C @ Pt.reshape(n, n * K)).reshape(m, n, K)  # (C P_k)_{aj}
+    X = (C @ np.ascontiguousarray(CPt.transpose(1, 0, 2)).reshape(n, m * K)).reshape(m, m, K)  # X_ba = S_ab
+    St = 0.5 * (X + X.transpose(1, 0, 2)) + R[:, :, None]
+    Lt = _cholesky_t(St)
+    diag = np.diagonal(Lt).T  # (m, K)
+    ok = (diag > 0.0).all(axis=0)
+    sdiag = np.diagonal(St).T  # the range that needs no rescaling: max |S_ij| = max_i S_ii for PD S
+    if not (_FAST_RANGE[0] < sdiag.min() and sdiag.max() < _FAST_RANGE[1]):
+        smax = sdiag.max(axis=0)
+        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+    if not ok.all():
+        St[:, :, ~ok] = Lt[:, :, ~ok] = np.eye(m)[:, :, None]
+        diag = np.diagonal(Lt).T
+    gains_t = _back_t(Lt, _forward_t(Lt, CPt)).transpose(1, 0, 2)  # (n, m, K) = (S^-1 C P)^T = P C^T S^-1
+    log_norm = 2.0 * np.log(diag).sum(axis=0) + m * _LOG_2PI
+    LPt = _cholesky_t(Pt)
+    okP = (np.diagonal(LPt) > 0.0).all(axis=1)
+    if not okP.all():  # singular P_k: the eigendecomposition factor
+        LPt[:, :, ~okP] = psd_factor(covs[~okP]).transpose(1, 2, 0)
+    # Joseph form F F^T, F = [L_P - K (C L_P), K L_R] (see joseph_covariance), entries-first
+    CLt = (C @ LPt.reshape(n, n * K)).reshape(m, n, K)
+    Ft = np.empty((n, n + m, K))
+    AL = Ft[:, :n]
+    np.subtract(LPt, gains_t[:, 0, None, :] * CLt[0][None], out=AL)
+    for a in range(1, m):
+        AL -= gains_t[:, a, None, :] * CLt[a][None]
+    Ft[:, n:] = np.einsum("iak,ab->ibk", gains_t, R_factor)
+    post_t = np.empty((n, n, K))
+    for i in range(n):
+        for j in range(i + 1):
+            post_t[i, j] = post_t[j, i] = np.einsum("lk,lk->k", Ft[i], Ft[j])
+    back = lambda A: np.ascontiguousarray(A.transpose(2, 0, 1))  # noqa: E731
+    return CovariancePartBatch(back(St), back(Lt), log_norm, back(gains_t), back(post_t), ok)
+
+
+def _cholesky_t(St: np.ndarray) -> np.ndarray:
+    """The column recursion of :func:`small_cholesky` on an entries-first stack (m, m, K)."""
+    m = St.shape[0]
+    L = np.zeros_like(St)
+    for j in range(m):
+        d = St[j, j]
+        for k in range(j):
+            d = d - L[j, k] * L[j, k]
+        r = np.sqrt(d)
+        L[j, j] = r
+        for i in range(j + 1, m):
+            e = St[i, j]
+            for k in range(j):
+                e = e - L[i, k] * L[j, k]
+            L[i, j] = e / r
+    return L
+
+
+def _back_t(Lt: np.ndarray, Zt: np.ndarray) -> np.ndarray:
+    """Back substitution L_k^T X_k = Z_k on entries-first stacks Lt (m, m, K), Zt (m, r, K) (in place)."""
+    m = Lt.shape[0]
+    for j in range(m - 1, -1, -1):
+        e = Zt[j]
+        for k in range(j + 1, m):
+            e = e - Lt[k, j] * Zt[k]
+        Zt[j] = e / Lt[j, j]
+    return Zt
+
+
+def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
+    """:func:`covariance_part_batch` for a scalar sensor y = c^T x + n, n ~ N(0, r): elementwise, no solve."""
+    K, n = covs.shape[:2]
+    CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
+    s = CP @ c + r  # S_k
+    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
+    s = np.where(ok, s, 1.0)
+    gains = CP / s[:, None]  # (K, n)
+    # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
+    LP = psd_roots(covs)
+    cL = (np.swapaxes(LP, -1, -2).reshape(K * n, n) @ c).reshape(K, n)  # c^T L_P
+    post_covs = gram(LP - gains[:, :, None] * cL[:, None, :])
+    if r > 0.0:
+        post_covs += r * gains[:, :, None] * gains[:, None, :]
+    return CovariancePartBatch(s[:, None, None], s, np.log(s) + _LOG_2PI, gains, symmetric_part(post_covs), ok)
+
+
+def mean_part_batch(means: np.ndarray, Y: np.ndarray, C: np.ndarray, part: CovariancePartBatch):
+    r"""The data part: ``(post means (K, n), log-likelihoods (K,), squared Mahalanobis (K,), innovations (K, m))``.
+
+    .. math:: \nu_k = y_k - C x_k, \quad x_k^+ = x_k + K_k \nu_k, \quad
+              \log p(y_k) = -\tfrac12 (\nu_k^T S_k^{-1} \nu_k + \log\det S_k + m \log 2\pi).
+
+    ``Y`` is (K, m), or (m,) for one measurement shared by the components.
+    """
+    m = C.shape[0]
+    if m == 1:
+        nu = Y[..., 0] - means @ C[0]
+        maha = nu * nu / part.chol
+        post = means + part.gains * nu[:, None]
+        nu = nu[:, None]
+    else:
+        nu = Y - means @ C.T  # (K, m)
+        z = stack_forward(part.chol, nu[..., None])[..., 0]
+        maha = np.einsum("ki,ki->k", z, z)
+        post = means + np.einsum("kij,kj->ki", part.gains, nu)
+    return post, -0.5 * (maha + part.log_norm), maha, nu
+
+
+def fast_linear_update_batch(means: np.ndarray, covs: np.ndarray, meas: LinearMeasurement, y: np.ndarray,
+                             max_maha: float) -> LinearUpdateBatch | None:
+    r""":func:`linear_update_batch` (Joseph form, a linear sensor) by the batched kernels, or None.
+
+    The numbers are those of :func:`linear_update_batch` to round-off.  Its relative Mahalanobis
+    distances (:func:`relative_mahalanobis`) matter only for a measurement far from every component;
+    here, with the smallest squared distance :math:`d_r` below ``max_maha``, the differences
+    :math:`d_i - d_r` are taken directly (error ~ eps * ``max_maha``).  None -- the caller then runs
+    :func:`linear_update_batch`, whose guards decide -- when a component leaves the kernel's range
+    (:func:`covariance_part_batch`), a result is not finite, or :math:`d_r \ge` ``max_maha``.
+    """
+    C = meas.C
+    with np.errstate(all="ignore"):
+        part = covariance_part_batch(covs, C, meas.R, meas.R_factor)
+        if not part.ok.all():
+            return None
+        post_means, loglik, maha, nu = mean_part_batch(means, y, C, part)
+        maha_r = float(maha.min())
+        if not (maha_r < max_maha and math.isfinite(loglik.sum() + post_means.sum() + part.post_covs.sum())):
+            return None
+    gains = part.gains[:, :, None] if C.shape[0] == 1 else part.gains
+    return LinearUpdateBatch(gains, nu, part.S, loglik, post_means, part.post_covs, loglik + 0.5 * maha_r,
+                             -0.5 * maha_r)
