@@ -312,10 +312,13 @@ def test_wasserstein_filter_against_authors_wkf():
 def test_wasserstein_filter_batch_equals_loop_of_wdr_update():
     from wasserstein_est.experiments.robust.experiment import run_wkf, run_wkf_batch
 
+    # The batch warm-starts each step from the previous gains and the loop does not: different paths to
+    # the same certified tolerance, so the estimates agree to the gains' accuracy, ~sqrt(tol) (measured
+    # 2e-5 at 1e-10, 4e-7 at 1e-13).
     f, ys, _ = _filters()
-    est, _ = run_wkf(ys[:15], 0.1, 1e-10)
-    est_b, iters, unconverged = run_wkf_batch(np.stack([ys[:15]] * 2), np.array([0.1, 0.0]), 1e-10)
-    np.testing.assert_allclose(est_b[0], est, atol=1e-12)
+    est, _ = run_wkf(ys[:15], 0.1, 1e-13)
+    est_b, iters, unconverged = run_wkf_batch(np.stack([ys[:15]] * 2), np.array([0.1, 0.0]), 1e-13)
+    np.testing.assert_allclose(est_b[0], est, atol=5e-6)
     assert unconverged.sum() == 0 and iters[1] == 0
 
 

@@ -38,10 +38,13 @@ def test_robust_updates_are_registered():
 def test_run_filter_wdr_equals_experiment_wkf(data, rho):
     ys, _ = data
     belief, dyn, meas = _model()
-    run = we.run_filter(belief, dyn, meas, ys, update="wdr", rho=rho, tol=1e-10)
-    ref, meta = run_wkf(ys, rho, 1e-10)
+    # run_filter warm-starts each solve from the previous gain, run_wkf does not: different paths to the
+    # same certified tolerance, so the means agree to the gains' accuracy ~ sqrt(tol) (measured 4e-7 at 1e-13)
+    run = we.run_filter(belief, dyn, meas, ys, update="wdr", rho=rho, tol=1e-13)
+    ref, meta = run_wkf(ys, rho, 1e-13)
     assert meta["statuses"] == {"optimal": T} and set(run.statuses) == {"optimal"}
-    np.testing.assert_allclose(run.means, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.means, ref, rtol=0, atol=5e-6)
+    assert max(r.extras["gap"] / r.extras["objective"] for r in run.results) <= 1e-13
     # the robust filter is not the Kalman filter on this trajectory (the test could tell them apart)
     assert np.max(np.abs(run.means - run_kf(ys))) > 1e-2
 

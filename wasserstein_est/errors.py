@@ -28,8 +28,13 @@ class W2MapFallbackWarning(UserWarning):
     """The joint W2-map fit (Ipopt) failed; the GSF-class fit was returned instead (status recorded)."""
 
 
+class WDRFallbackWarning(UserWarning):
+    """Frank-Wolfe ended above its tolerance; the Wasserstein update solved the SDP instead (status recorded)."""
+
+
 class ProblemFileError(ValueError):
     """A problem file is malformed; the message names the file and the field."""
 
 
-__all__ = ["NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError", "W2MapFallbackWarning"]
+__all__ = ["NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError", "W2MapFallbackWarning",
+           "WDRFallbackWarning"]

@@ -39,12 +39,13 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import check_rng, freeze
+from ._validation import check_array, check_rng, freeze
 from .distributions import Gaussian, GaussianMixture
 from .dynamics import LinearDynamics, NonlinearDynamics
 from .gsf import gsf_step
 from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
                      kalman_step)
+from .linalg import cholesky_or_raise, symmetric_part
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
 from .prediction import predict
@@ -312,6 +313,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
             and belief.dim == dynamics.dim_state == meas.dim_state
             and not opts and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
         return _run_linear_kalman(belief, dynamics, meas, rows, update_first, **update_kwargs)
+    if (upd is wdr_update and type(belief) is Gaussian and type(dynamics) is LinearDynamics
+            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
+            and belief.dim == dynamics.dim_state == meas.dim_state and not opts):
+        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, **update_kwargs)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
@@ -345,6 +350,79 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         total = float(np.sum(ll_arr))
     return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, total, tuple(statuses),
                      tuple(results))
+
+
+def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+                    update_first: bool, *, rho, method: str = "frank-wolfe", warm_start=None,
+                    unconverged: str = "sdp", **options) -> FilterRun:
+    """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Wasserstein update.
+
+    The same recursion as the general loop with :func:`~wasserstein_est.robust.update.wdr_update`, on arrays
+    validated once (the options, ``rho``, the model); the nominal joint of each step is built here and not
+    re-validated, and each Frank-Wolfe solve is warm-started from the previous step's gain (``warm_start``
+    for the first).  A warm start changes only the path: each step meets the same certified tolerance, and
+    an unconverged step falls back or raises as in ``wdr_update`` (its status says so).
+    """
+    from .robust.update import check_nonnegative, check_wdr_options, nominal_joint, wdr_step
+
+    n, m = belief.dim, meas.dim_meas
+    rho_f = check_nonnegative(rho, "rho", "the W2 radius")
+    opts = check_wdr_options(method, {**{k: None for k in ("tol", "max_iter", "step", "solver")}, **options,
+                                      "warm_start": warm_start}, unconverged)
+    unknown = set(options) - {"tol", "max_iter", "step", "solver"}
+    if unknown:
+        raise ValueError(f"unknown option(s) of the Wasserstein update: {', '.join(sorted(unknown))}")
+    G = None if warm_start is None else check_array(warm_start, "warm_start", shape=(n, m))
+    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
+    T = len(rows)
+    priors, posts, lls, statuses, results = [None] * T, [None] * T, [0.0] * T, [None] * T, [None] * T
+    x, P = belief.mean, belief.cov
+    for k in range(T):
+        if not update_first or k > 0:
+            x, P = F @ x, symmetric_part(F @ P @ F.T + Q)
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+                raise ValueError(f"step {k}: the prediction is not finite (the dynamics diverge)")
+        prior = Gaussian._trusted(x, P)
+        priors[k] = prior
+        if rows[k] is None:
+            posts[k] = prior
+            continue
+        try:
+            y = meas.check_y(rows[k])
+        except ValueError as exc:
+            raise ValueError(f"ys[{k}]: {exc}") from None
+        PCt = P @ C.T
+        mu = np.concatenate([x, C @ x])
+        Sigma = np.empty((n + m, n + m))
+        Sigma[:n, :n], Sigma[:n, n:], Sigma[n:, :n], Sigma[n:, n:] = P, PCt, PCt.T, C @ PCt + R
+        Sigma = symmetric_part(Sigma)
+        _check_wdr_pd(Sigma, k)
+        out = wdr_step(x, mu, Sigma, y, rho_f, method, opts, G if method == "frank-wolfe" else None, unconverged)
+        G = out.gain
+        posts[k], lls[k], statuses[k], results[k] = out.posterior, out.log_likelihood, out.status, out
+        x, P = out.posterior.mean, out.posterior.cov
+    means = freeze(np.stack([p.mean for p in posts]))
+    covs = freeze(np.stack([p.cov for p in posts]))
+    measured = freeze(np.array([r is not None for r in rows]))
+    ll_arr = freeze(np.array(lls, dtype=float))
+    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, float(np.sum(ll_arr)),
+                     tuple(statuses), tuple(results))
+
+
+def _check_wdr_pd(Sigma: np.ndarray, k: int) -> None:
+    """A ValueError naming step ``k`` unless the nominal joint covariance is finite and positive definite."""
+    if np.all(np.isfinite(Sigma)):
+        try:
+            np.linalg.cholesky(Sigma)
+            return
+        except np.linalg.LinAlgError:
+            pass
+    else:
+        raise ValueError(f"step {k}: the nominal joint covariance is not finite (the filter diverged)")
+    try:
+        cholesky_or_raise(Sigma, "the nominal joint covariance [P, PC^T; CP, CPC^T + R]", indexed=False)
+    except ValueError as exc:
+        raise ValueError(f"step {k}: {exc}") from None
 
 
 #: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of

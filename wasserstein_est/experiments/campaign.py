@@ -462,6 +462,21 @@ def _run_guarded(trial_fn, config, trial: int) -> dict:
     return rec
 
 
+def _run_guarded_block(block_fn, config, trials: list) -> list:
+    with InterruptGuard():
+        recs = block_fn(config, trials)
+    if not isinstance(recs, list) or len(recs) != len(trials):
+        raise CampaignError(f"the block function must return one record per trial ({len(trials)}); got "
+                            f"{len(recs) if isinstance(recs, list) else type(recs).__name__}")
+    return recs
+
+
+def _blocks(todo: list, size: int, workers: int) -> list[list]:
+    """``todo`` in consecutive blocks of at most ``size``, at least one block per worker where there are enough."""
+    size = max(1, min(size, -(-len(todo) // max(workers, 1))))
+    return [todo[i:i + size] for i in range(0, len(todo), size)]
+
+
 def _stamp(rec, trial: int, fp: str) -> dict:
     if not isinstance(rec, dict):
         raise CampaignError(f"the trial function must return a dict; trial {trial} returned {type(rec).__name__}")
@@ -556,6 +571,8 @@ def run_campaign(
     validate: Callable | None = None,
     progress: Callable | None = None,
     notify: Callable | None = None,
+    block_fn: Callable | None = None,
+    block_size: int = 1,
 ) -> list[dict]:
     """Run trials ``0 .. n_trials - 1`` of ``trial_fn`` and return their records, sorted by trial.
 
@@ -585,6 +602,13 @@ def run_campaign(
         ``progress(done, total)``, at the start and after each finished trial.
     notify : callable, optional
         ``notify(message)`` for one-line reports; default: a :class:`CampaignWarning`.
+    block_fn : callable, optional
+        ``block_fn(config, trials) -> list of records``, equal to ``[trial_fn(config, t) for t in trials]``
+        but faster (trials in lockstep).  With it each task is a block of at most ``block_size``
+        consecutive trials (at least one block per worker); each record is still written and validated
+        on its own.  A Ctrl-C loses the blocks in flight, not the finished ones.
+    block_size : int
+        Trials per block (with ``block_fn``).
 
     Returns
     -------
@@ -634,12 +658,23 @@ def run_campaign(
                     progress(len(done), n_trials)
 
             try:
-                if client is not None:
-                    _run_dask(client, trial_fn, config, todo, finish)
-                elif workers == 1:
-                    _run_serial(trial_fn, config, todo, finish)
+                if block_fn is not None:
+                    n_workers = 1 if client is None and workers == 1 else (workers if client is None else 2)
+                    blocks = _blocks(todo, block_size, n_workers)
+
+                    def finish_block(recs, trials):
+                        for rec, t in zip(recs, trials):
+                            finish(rec, t)
+
+                    run, fn, units, fin = _run_guarded_block, block_fn, blocks, finish_block
                 else:
-                    _run_processes(trial_fn, config, todo, workers, finish)
+                    run, fn, units, fin = _run_guarded, trial_fn, todo, finish
+                if client is not None:
+                    _run_dask(client, fn, config, units, fin, run)
+                elif workers == 1:
+                    _run_serial(fn, config, units, fin, run)
+                else:
+                    _run_processes(fn, config, units, workers, fin, run)
             except KeyboardInterrupt:
                 raise CampaignInterrupted(len(done), trials_path) from None
             return [done[t] for t in sorted(done)]
@@ -650,23 +685,23 @@ def run_campaign(
             client.close()
 
 
-def _run_serial(trial_fn, config, todo, finish) -> None:
+def _run_serial(trial_fn, config, todo, finish, run=_run_guarded) -> None:
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
         for t in todo:
-            finish(_run_guarded(trial_fn, config, t), t)
+            finish(run(trial_fn, config, t), t)
 
 
-def _run_processes(trial_fn, config, todo, workers, finish) -> None:
+def _run_processes(trial_fn, config, todo, workers, finish, run=_run_guarded) -> None:
     pool = ProcessPoolExecutor(max_workers=min(workers, max(len(todo), 1)), initializer=_worker_init,
                                initargs=(os.getpid(),))
     ok = False
     try:
-        futures = {pool.submit(_run_guarded, trial_fn, config, t): t for t in todo}
+        futures = {pool.submit(run, trial_fn, config, t): i for i, t in enumerate(todo)}
         try:
             for fut in as_completed(futures):
-                finish(fut.result(), futures[fut])
+                finish(fut.result(), todo[futures[fut]])
         except BrokenProcessPool:
             raise CampaignError("a worker process died (killed, or out of memory); the finished trials are "
                                 "kept: continue with --resume") from None
@@ -682,10 +717,10 @@ def _run_processes(trial_fn, config, todo, workers, finish) -> None:
         pool.shutdown(wait=True)
 
 
-def _run_dask(client, trial_fn, config, todo, finish) -> None:
+def _run_dask(client, trial_fn, config, todo, finish, run=_run_guarded) -> None:
     from dask.distributed import as_completed as dask_as_completed
 
-    futures = [client.submit(_run_guarded, trial_fn, config, t, pure=False) for t in todo]
+    futures = [client.submit(run, trial_fn, config, t, pure=False) for t in todo]
     trial_of = {fut.key: t for fut, t in zip(futures, todo)}
     ok = False
     try:

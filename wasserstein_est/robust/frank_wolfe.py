@@ -75,6 +75,9 @@ Departures from the authors' ``Frank_Wolfe.m``
 
 from __future__ import annotations
 
+import functools
+import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,6 +95,30 @@ from ..linalg import cholesky_or_raise, symmetric_part
 DEFAULT_TOL = 1e-12
 DEFAULT_MAX_ITER = 10_000
 STEPS = ("exact", "authors")
+BACKENDS = ("auto", "numpy", "numba")
+#: The stall rule (:class:`_Stall`): first check at this iteration, then every STALL_WINDOW iterations.
+STALL_START = 200
+STALL_WINDOW = 100
+#: The stall rule stops a problem only if even this many times its measured rate would not reach the tolerance.
+STALL_SLACK = 3.0
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_kernel():
+    """The Numba-compiled Frank-Wolfe iteration (:func:`._fw_numba.fw_exact`), or None without Numba.
+
+    Imported (and compiled, or loaded from Numba's cache) on first use, so that ``import wasserstein_est``
+    does not load Numba.  ``WASSERSTEIN_EST_NUMBA=0`` in the environment turns it off.
+    """
+    import os
+
+    if os.environ.get("WASSERSTEIN_EST_NUMBA", "1") == "0":
+        return None
+    try:
+        from ._fw_numba import fw_exact
+    except ImportError:
+        return None
+    return fw_exact
 
 
 @dataclass(frozen=True)
@@ -177,7 +204,8 @@ def check_nonnegative(value, name: str, meaning: str) -> float:
     return v
 
 
-def _check_options(tol, max_iter, step):
+def check_fw_options(tol, max_iter, step):
+    """Validate Frank-Wolfe's ``tol`` (> 0), ``max_iter`` (int >= 0) and ``step``; returns ``(tol, max_iter)``."""
     try:
         tol_f = float(tol)
     except (TypeError, ValueError):
@@ -211,10 +239,110 @@ def bayes_gain(S: np.ndarray, n: int) -> tuple[np.ndarray, float]:
     numpy.linalg.LinAlgError
         If ``S_yy`` is not positive definite (no validation: an internal kernel).
     """
+    if S.shape[0] - n == 1:  # scalar y: no factorization
+        Sxy = S[:n, n:]
+        G = Sxy / S[n, n]
+        return G, float(np.trace(S[:n, :n]) - np.sum(G * Sxy))
     L = np.linalg.cholesky(S[n:, n:])
     Z = np.linalg.solve(L, S[n:, :n])  # L^{-1} S_yx
     G = np.linalg.solve(L.T, Z).T
     return G, float(np.trace(S[:n, :n]) - np.sum(Z * Z))
+
+
+def _gain_directions(G: np.ndarray):
+    r"""Thin SVD :math:`G = \bar U \mathrm{diag}(\sigma) \bar V^T`: ``U`` (n, r), ``sigma2`` (r,), ``Vs`` = :math:`\bar V \mathrm{diag}(\sigma)` (m, r), r = min(n, m).
+
+    For a column G (m = 1) in closed form.
+    """
+    n, m = G.shape
+    if m == 1:
+        g = G[:, 0]
+        s2 = float(g @ g)
+        if s2 > 0.0:
+            s = math.sqrt(s2)
+            return (g / s)[:, None], np.array([s2]), np.array([[s]])
+        U = np.zeros((n, 1))
+        U[0, 0] = 1.0
+        return U, np.zeros(1), np.zeros((1, 1))
+    U, sv, Vt = np.linalg.svd(G, full_matrices=False)
+    return U, sv * sv, Vt.T * sv
+
+
+def _secular_t(lam, s, lam1, rho):
+    r"""The root :math:`t = \gamma - \lambda_1 > 0` of :math:`\sum_i s_i \lambda_i^2 / (t + \lambda_1 - \lambda_i)^2 = \rho^2`.
+
+    In :math:`t` rather than :math:`\gamma`: at a large radius :math:`\gamma - \lambda_1 \sim \rho^{-1}`
+    and :math:`\gamma - \lambda_i` would lose its digits to cancellation.  Safeguarded Newton on the
+    decreasing :math:`\rho^{-1} - \varphi(t)^{-1/2}` (linear in :math:`t` when one term dominates) inside
+    the bracket :math:`\max_i(\lambda_i \sqrt{s_i}/\rho - \delta_i) \le t \le \lambda_1 \sqrt{\sum_i s_i}/\rho`.
+    ``lam``, ``s`` are Python lists (a few terms) or arrays.
+    """
+    delta = [lam1 - li for li in lam]
+    lo = max(max(li * math.sqrt(si) / rho - di for li, si, di in zip(lam, s, delta)), 0.0)
+    hi = lam1 * math.sqrt(sum(s)) / rho
+    inv_rho = 1.0 / rho
+
+    def fun(t):
+        phi = dphi = 0.0
+        for li, si, di in zip(lam, s, delta):
+            q = li / (t + di)
+            w = si * q * q
+            phi += w
+            dphi -= 2.0 * w / (t + di)
+        return inv_rho - phi**-0.5, 0.5 * phi**-1.5 * dphi
+
+    if lo <= 0.0:
+        lo = hi * 1e-300
+    return _safeguarded_newton(fun, lo, hi, lo, 4 * np.finfo(float).eps * hi)
+
+
+def _oracle(Sig: np.ndarray, n: int, G: np.ndarray, rho: float, tr_xx: float):
+    r"""The linear oracle :math:`L = K \Sigma K` (the paper's Algorithm 1) in the rank-``r`` form.
+
+    With :math:`G = \bar U \mathrm{diag}(\sigma) \bar V^T`, :math:`D = [I, -G]^T [I, -G]` has the
+    eigenvalues :math:`\lambda_j = 1 + \sigma_j^2` on :math:`w_j = [\bar u_j; -\sigma_j \bar v_j] / \sqrt{\lambda_j}`,
+    1 on :math:`\{[z; 0]: z \perp \bar U\}` and 0 elsewhere, so
+
+    .. math:: K - I = c_0 \begin{bmatrix} I - \bar U \bar U^T & 0 \\ 0 & 0 \end{bmatrix}
+              + \sum_j c_j w_j w_j^T, \qquad c_j = \frac{\lambda_j}{\gamma - \lambda_j},\;
+              c_0 = \frac{1}{\gamma - 1},
+
+    and the secular equation has ``r + 1`` terms (:math:`s_0 = \mathrm{tr}\,\Sigma_{xx} - \mathrm{tr}\,\bar U^T
+    \Sigma_{xx} \bar U`, :math:`s_j = w_j^T \Sigma w_j`).  Returns ``L`` and :math:`\gamma`.
+    """
+    d = Sig.shape[0]
+    U, sig2, Vs = _gain_directions(G)
+    r = U.shape[1]
+    lam = 1.0 + sig2
+    Z = np.zeros((d, 2 * r))
+    Z[:n, :r] = U
+    Z[:n, r:] = U / np.sqrt(lam)
+    Z[n:, r:] = -Vs / np.sqrt(lam)
+    SZ = Sig @ Z
+    ZSZ = np.sum(Z * SZ, axis=0)
+    s = np.clip(ZSZ[r:], 0.0, None).tolist()
+    lam_l = lam.tolist()
+    block = n > r  # the eigenvalue 1 on x-directions orthogonal to range(G)
+    if block:
+        s0 = max(tr_xx - float(np.sum(ZSZ[:r])), 0.0)
+        lam_l.append(1.0)
+        s.append(s0)
+    lam1 = max(lam_l)
+    t = _secular_t(lam_l, s, lam1, rho)
+    c = [li / (t + lam1 - li) for li in lam_l]
+    c0 = c.pop() if block else 0.0
+    e = np.empty(2 * r)
+    e[:r] = -c0
+    e[r:] = c
+    Ze = Z * e
+    AS = Ze @ SZ.T  # (K - I) Sigma, without the c0 J part
+    if block:
+        AS[:n] += c0 * Sig[:n]
+    A = Ze @ Z.T
+    if block:
+        A[:n, :n] += c0 * np.eye(n)
+    L = Sig + AS + AS.T + AS @ A
+    return symmetric_part(L), lam1 + t
 
 
 def linear_oracle(Sigma: np.ndarray, G: np.ndarray, rho: float) -> tuple[np.ndarray, float]:
@@ -242,26 +370,12 @@ def linear_oracle(Sigma: np.ndarray, G: np.ndarray, rho: float) -> tuple[np.ndar
         ``Sigma`` are the caller's, as in :func:`wdr_frank_wolfe`).
     """
     n = G.shape[0]
-    U = np.vstack([np.eye(n), -G.T])  # D = U U^T, (d, n)
-    lam, V = np.linalg.eigh(U.T @ U)  # eigenvalues of I + G G^T, all >= 1
-    W = (U @ V) / np.sqrt(lam)  # orthonormal eigenvectors of D for lam
-    B = Sigma @ W
-    M = symmetric_part(W.T @ B)
-    s = np.clip(np.diag(M), 0.0, None)
-    lam1, s1 = lam[-1], s[-1]
-
-    lo = lam1 * (1.0 + np.sqrt(s1) / rho)
-    hi = lam1 * (1.0 + np.sqrt(np.trace(Sigma)) / rho)
-    gamma = _secular_root(lam, s, rho, lo, hi)
-    c = lam / (gamma - lam)
-    Wc = W * c
-    L = Sigma + Wc @ B.T + B @ Wc.T + Wc @ M @ Wc.T
-    return symmetric_part(L), float(gamma)
+    return _oracle(Sigma, n, G, float(rho), float(np.trace(Sigma[:n, :n])))
 
 
 def _safeguarded_newton(fun, lo: float, hi: float, x: float, xtol: float) -> float:
     """Root of a decreasing ``fun`` (returning value and derivative) in [lo, hi]: Newton, bisection when it leaves the bracket."""
-    for _ in range(100):
+    for _ in range(200):
         f, df = fun(x)
         if f > 0:
             lo = x
@@ -278,56 +392,109 @@ def _safeguarded_newton(fun, lo: float, hi: float, x: float, xtol: float) -> flo
     return x
 
 
-def _secular_root(lam: np.ndarray, s: np.ndarray, rho: float, lo: float, hi: float) -> float:
-    r"""Solve :math:`\sum_i s_i \lambda_i^2/(\gamma - \lambda_i)^2 = \rho^2` for :math:`\gamma \in [lo, hi]`.
-
-    Newton on :math:`\rho^{-1} - \varphi(\gamma)^{-1/2}` (decreasing, and linear in :math:`\gamma` when one
-    term dominates), safeguarded by the bracket.
-    """
-
-    def fun(gamma):
-        c = lam / (gamma - lam)
-        phi = s @ c**2
-        dphi = -2.0 * (s @ (c**2 / (gamma - lam)))
-        return 1.0 / rho - phi**-0.5, 0.5 * phi**-1.5 * dphi
-
-    return _safeguarded_newton(fun, lo, hi, lo, 4 * np.finfo(float).eps * hi)
-
-
 def _exact_step(S: np.ndarray, E: np.ndarray, n: int) -> tuple[float, np.ndarray, float]:
     r"""argmax over :math:`\alpha \in [0, 1]` of the concave :math:`f(S + \alpha E)` (see the module docstring).
 
     Returns :math:`\alpha`, and the gain and objective at :math:`S + \alpha E` from the same
-    decomposition: :math:`G = (P + \alpha Q)\,\mathrm{diag}(1/(1 + \alpha\kappa))\,V^T`.
+    decomposition: :math:`G = (P + \alpha Q)\,\mathrm{diag}(1/(1 + \alpha\kappa))\,V^T`.  For a scalar y
+    the decomposition is a division.
     """
-    Ly = np.linalg.cholesky(S[n:, n:])
-    Li_E = np.linalg.solve(Ly, E[n:, n:])
-    kappa, Wy = np.linalg.eigh(symmetric_part(np.linalg.solve(Ly, Li_E.T)))  # L^-1 E_yy L^-T
-    V = np.linalg.solve(Ly.T, Wy)  # E_yy V = S_yy V diag(kappa), V^T S_yy V = I
+    m = S.shape[0] - n
+    if m == 1:
+        a = S[n, n]
+        V = np.array([[1.0 / math.sqrt(a)]])
+        kappa = [E[n, n] / a]
+    else:
+        Ly = np.linalg.cholesky(S[n:, n:])
+        Li_E = np.linalg.solve(Ly, E[n:, n:])
+        kap, Wy = np.linalg.eigh(symmetric_part(np.linalg.solve(Ly, Li_E.T)))  # L^-1 E_yy L^-T
+        V = np.linalg.solve(Ly.T, Wy)  # E_yy V = S_yy V diag(kappa), V^T S_yy V = I
+        kappa = kap.tolist()
     P = S[:n, n:] @ V
     Q = E[:n, n:] @ V
-    p = np.sum(P * P, axis=0)
-    r = np.sum(P * Q, axis=0)
-    q = np.sum(Q * Q, axis=0)
-    trE = np.trace(E[:n, :n])
+    p = np.sum(P * P, axis=0).tolist()
+    r = np.sum(P * Q, axis=0).tolist()
+    q = np.sum(Q * Q, axis=0).tolist()
+    trE = float(np.trace(E[:n, :n]))
+    terms = list(zip(kappa, p, r, q))
 
-    def slope(a):  # d/da f(S + a E) and its derivative; den > 0 on [0, 1]
-        den = 1.0 + a * kappa
-        num = p + 2 * a * r + a * a * q
-        dnum = 2 * r + 2 * a * q
-        t1 = dnum * den - kappa * num
-        return trE - np.sum(t1 / den**2), -np.sum((2 * q * den**2 - 2 * kappa * t1) / den**3)
+    def slope(al):  # d/da f(S + a E) and its derivative; den > 0 on [0, 1]
+        g = trE
+        dg = 0.0
+        for kj, pj, rj, qj in terms:
+            den = 1.0 + al * kj
+            num = pj + 2 * al * rj + al * al * qj
+            t1 = (2 * rj + 2 * al * qj) * den - kj * num
+            g -= t1 / (den * den)
+            dg -= (2 * qj * den * den - 2 * kj * t1) / (den * den * den)
+        return g, dg
 
     if slope(1.0)[0] >= 0.0:
-        a = 1.0
+        al = 1.0
     elif slope(0.0)[0] <= 0.0:
-        a = 0.0
+        al = 0.0
     else:
-        a = _safeguarded_newton(slope, 0.0, 1.0, 0.0, 1e-15)
-    den = 1.0 + a * kappa
-    G = ((P + a * Q) / den) @ V.T
-    obj = float(np.trace(S[:n, :n]) + a * trE - np.sum((p + 2 * a * r + a * a * q) / den))
-    return a, G, obj
+        al = _safeguarded_newton(slope, 0.0, 1.0, 0.0, 1e-15)
+    den = 1.0 + al * np.array(kappa)
+    G = ((P + al * Q) / den) @ V.T
+    obj = float(np.trace(S[:n, :n]) + al * trE - np.sum((np.array(p) + 2 * al * np.array(r) + al * al * np.array(q)) / den))
+    return al, G, obj
+
+
+def _gap(E: np.ndarray, G: np.ndarray, n: int) -> float:
+    r""":math:`\langle D, E \rangle = \mathrm{tr}([I, -G] E [I, -G]^T)` without forming D."""
+    Exy = E[:n, n:]
+    return float(np.trace(E[:n, :n]) - 2.0 * np.sum(G * Exy) + np.sum((G @ E[n:, n:]) * G))
+
+
+def unit_scale(Sigma: np.ndarray) -> float:
+    r"""A power of 4 near :math:`\mathrm{tr}\,\Sigma / d`: dividing by it (and :math:`\rho` by its exact root) is exact.
+
+    The minimax problem is homogeneous: :math:`(\Sigma, \rho) \to (s\Sigma, \sqrt s \rho)` maps
+    :math:`S^\star \to s S^\star` and keeps :math:`G`; the solvers work at unit scale so that their
+    tolerances and brackets do not depend on the units.
+    """
+    v = float(np.trace(Sigma)) / Sigma.shape[0]
+    return 4.0 ** round(math.log(v, 4.0))
+
+
+def _fw_iterate(Sig, n, rho, tol, max_iter, step, G_warm, record):
+    """Frank-Wolfe on the unit-scale problem; returns S, G, obj, gap, iterations, status, history lists."""
+    tr_xx = float(np.trace(Sig[:n, :n]))
+    S = Sig
+    G, obj = bayes_gain(S, n)
+    if G_warm is not None:  # warm start: the oracle's answer to the previous gain is feasible here
+        S1 = _oracle(Sig, n, G_warm, rho, tr_xx)[0]
+        try:
+            G1, obj1 = bayes_gain(S1, n)
+        except np.linalg.LinAlgError:
+            obj1 = -np.inf
+        if obj1 > obj:
+            S, G, obj = S1, G1, obj1
+    objs, gaps, steps = [], [], []
+    k = 0
+    stall = [math.inf, math.inf]
+    while True:
+        L = _oracle(Sig, n, G, rho, tr_xx)[0]
+        E = L - S
+        gap = _gap(E, G, n)
+        if record:
+            objs.append(obj)
+            gaps.append(gap)
+        if gap <= tol * obj:
+            return S, G, obj, gap, k, "optimal", (objs, gaps, steps)
+        if k >= max_iter or stall_check(k, gap, stall, tol * obj, max_iter):
+            return S, G, obj, gap, k, "max_iter", (objs, gaps, steps)
+        if step == "exact":
+            alpha, G, obj = _exact_step(S, E, n)
+            S = symmetric_part(S + alpha * E)
+        else:
+            alpha = 2.0 / (k + 2.0)
+            S = symmetric_part(S + alpha * E)
+            G, obj = bayes_gain(S, n)
+        if record:
+            steps.append(alpha)
+        k += 1
 
 
 def wdr_frank_wolfe(
@@ -339,6 +506,8 @@ def wdr_frank_wolfe(
     tol: float = DEFAULT_TOL,
     max_iter: int = DEFAULT_MAX_ITER,
     step: str = "exact",
+    warm_start=None,
+    backend: str = "numpy",
 ) -> WDRResult:
     r"""Solve the Wasserstein minimax MSE problem by Frank-Wolfe (the paper's Algorithm 2).
 
@@ -362,6 +531,15 @@ def wdr_frank_wolfe(
     step : {"exact", "authors"}
         ``"exact"`` line search (linear convergence) or the authors'
         :math:`\alpha_k = 2/(k+2)`.
+    warm_start : array-like (n, m), optional
+        A gain, e.g. the previous filter step's: the iteration starts from the
+        oracle's answer :math:`L(G_0)` (a feasible point) when its objective beats
+        the nominal :math:`\Sigma`'s.  Only the path changes: the stopping rule and
+        the certificate are the same.
+    backend : {"numpy", "auto", "numba"}, default "numpy"
+        ``"numba"`` (or ``"auto"`` with Numba installed) runs the same exact-step iteration compiled
+        (:mod:`wasserstein_est.robust._fw_numba`; ``history`` then holds only the last objective and
+        gap); the filter loops use ``"auto"``.
 
     Returns
     -------
@@ -374,7 +552,12 @@ def wdr_frank_wolfe(
     ValueError
         On a non-finite or mis-shaped ``mu``/``Sigma``, a ``Sigma`` that is not
         symmetric positive definite, ``n`` outside ``[1, d)``, a negative
-        ``rho``, or bad ``tol``/``max_iter``/``step``.
+        ``rho``, or bad ``tol``/``max_iter``/``step``/``warm_start``.
+
+    Notes
+    -----
+    The solve runs at unit scale (:func:`unit_scale`: :math:`\Sigma / s`, :math:`\rho / \sqrt s`,
+    exact powers of two) and scales back (:math:`S^\star s`), so the gain does not depend on the units.
 
     Examples
     --------
@@ -391,44 +574,71 @@ def wdr_frank_wolfe(
     >>> robust.status, bool(robust.objective > bayes.objective), bool(robust.relative_gap <= 1e-12)
     ('optimal', True, True)
     """
-    import time
-
     t0 = time.perf_counter()
     muv, Sig, n, rho = check_wdr_inputs(mu, Sigma, n, rho)
-    tol, max_iter = _check_options(tol, max_iter, step)
+    tol, max_iter = check_fw_options(tol, max_iter, step)
+    G_warm = None if warm_start is None else check_array(warm_start, "warm_start", shape=(n, Sig.shape[0] - n))
+    return solve_checked(muv, Sig, n, rho, tol, max_iter, step, G_warm, backend=backend, t0=t0)
+
+
+def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, step="exact", G_warm=None, *,
+                  record=True, backend="auto", t0=None) -> WDRResult:
+    r""":func:`wdr_frank_wolfe` on inputs already validated (no checks: for callers that built them).
+
+    Parameters
+    ----------
+    muv : ndarray (d,)
+    Sig : ndarray (d, d)
+        Symmetric positive definite.
+    n : int
+    rho : float
+        ``>= 0``.
+    tol, max_iter, step
+        As :func:`wdr_frank_wolfe`.
+    G_warm : ndarray (n, m) or None
+        Warm-start gain.
+    record : bool
+        Keep the per-iteration history (NumPy backend; the compiled one keeps the last objective and gap).
+    backend : {"auto", "numpy", "numba"}
+        ``"auto"``: the compiled iteration (:mod:`._fw_numba`) when Numba is installed and ``step="exact"``,
+        else NumPy.  Both run the same algorithm (tested to agree to round-off amplified by the stopping rule).
+    t0 : float, optional
+        ``time.perf_counter()`` at the start of the call, for ``timings``.
+
+    Returns
+    -------
+    WDRResult
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        Only on inputs that are not as stated (no validation).
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     method = f"frank-wolfe ({step})"
-    S = Sig.copy()
-    G, obj = bayes_gain(S, n)
     if rho == 0.0:
-        return WDRResult(S, G, muv[:n] - G @ muv[n:], muv, obj, 0.0, 0, "bayes", method,
+        G, obj = bayes_gain(Sig, n)
+        return WDRResult(Sig, G, muv[:n] - G @ muv[n:], muv, obj, 0.0, 0, "bayes", method,
                          {"objective": np.array([obj]), "gap": np.array([0.0]), "step": np.array([])},
                          {"total": time.perf_counter() - t0})
-    objs, gaps, steps = [], [], []
-    status = "max_iter"
-    k = 0
-    while True:
-        L, _ = linear_oracle(Sig, G, rho)
-        E = L - S
-        Dfac = np.vstack([np.eye(n), -G.T])  # D = Dfac Dfac^T
-        gap = float(np.sum((Dfac.T @ E) * Dfac.T))  # <D, L - S> = tr(Dfac^T E Dfac)
-        objs.append(obj)
-        gaps.append(gap)
-        if gap <= tol * obj:
-            status = "optimal"
-            break
-        if k >= max_iter:
-            break
-        if step == "exact":
-            alpha, G, obj = _exact_step(S, E, n)
-            S = symmetric_part(S + alpha * E)
-        else:
-            alpha = 2.0 / (k + 2.0)
-            S = symmetric_part(S + alpha * E)
-            G, obj = bayes_gain(S, n)
-        steps.append(alpha)
-        k += 1
-    history = {"objective": np.array(objs), "gap": np.array(gaps), "step": np.array(steps)}
-    return WDRResult(S, G, muv[:n] - G @ muv[n:], muv, obj, max(gap, 0.0), k, status, method, history,
+    s = unit_scale(Sig)
+    kernel = compiled_kernel() if backend != "numpy" and step == "exact" else None
+    if backend == "numba" and kernel is None:
+        raise ValueError("backend='numba' needs Numba (pip install numba) and step='exact'")
+    if kernel is not None:
+        Gw = np.zeros((n, Sig.shape[0] - n)) if G_warm is None else np.ascontiguousarray(G_warm, dtype=float)
+        S, G, obj, gap, k, ok = kernel(Sig / s, n, rho / math.sqrt(s), tol, max_iter, Gw, G_warm is not None,
+                                     STALL_START, STALL_WINDOW, STALL_SLACK)
+        status = "optimal" if ok else "max_iter"
+        objs, gaps, steps = [obj], [gap], []
+        method += " numba"
+    else:
+        S, G, obj, gap, k, status, (objs, gaps, steps) = _fw_iterate(Sig / s, n, rho / math.sqrt(s), tol,
+                                                                    max_iter, step, G_warm, record)
+    history = {"objective": s * np.array(objs), "gap": s * np.array(gaps), "step": np.array(steps)}
+    return WDRResult(s * S, G, muv[:n] - G @ muv[n:], muv, s * obj, s * max(gap, 0.0), k, status, method, history,
                      {"total": time.perf_counter() - t0})
 
 
@@ -454,119 +664,243 @@ def _batched_newton(fun, lo, hi, x, xtol, active):
 
 
 def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
-                          max_iter: int = DEFAULT_MAX_ITER) -> dict:
-    r""":func:`wdr_frank_wolfe` (exact line search) for a stack of problems sharing ``n`` and ``rho``.
+                          max_iter: int = DEFAULT_MAX_ITER, warm_start=None) -> dict:
+    r""":func:`wdr_frank_wolfe` (exact line search) for a stack of problems sharing ``n``.
 
-    The same iterations as the single-problem solver, batched over a leading
-    axis (each problem stops at its own certificate), so that Monte Carlo
-    campaigns pay NumPy's per-call overhead once per iteration, not once per
-    problem.
+    The same iterations as the single-problem solver (the rank-``r`` oracle, the secular equation in
+    :math:`t = \gamma - \lambda_1`, each problem at its own unit scale), batched over a leading axis
+    (each problem stops at its own certificate), so that Monte Carlo campaigns pay NumPy's per-call
+    overhead once per iteration, not once per problem.
 
     Parameters
     ----------
     mu : array-like (B, d)
     Sigma : array-like (B, d, d)
-        Each symmetric positive definite (checked by Cholesky).
+        Each symmetric positive definite.
     n, tol, max_iter
         As :func:`wdr_frank_wolfe`.
     rho : float or array-like (B,)
-        One radius, or one per problem (each ``>= 0``).
+        One radius, or one per problem (each a number ``>= 0``).
+    warm_start : array-like (B, n, m), optional
+        Gains to start from, as :func:`wdr_frank_wolfe`'s ``warm_start``.
 
     Returns
     -------
     dict
-        ``S`` (B, d, d), ``G`` (B, n, m), ``objective`` (B,), ``gap`` (B,),
-        ``iterations`` (B,), ``converged`` (B,) bool.
+        ``S`` (B, d, d), ``G`` (B, n, m), ``objective`` (B,), ``gap`` (B,) (the certificate
+        :math:`\langle D, L - S\rangle` at the returned point; 0 for ``rho = 0``), ``iterations`` (B,),
+        ``converged`` (B,) bool: ``gap <= tol * objective``.
 
     Raises
     ------
     ValueError
-        On mis-shaped input, a ``Sigma`` that is not positive definite, or a bad ``n``/``rho``/``tol``.
+        On mis-shaped or non-finite input, a ``Sigma`` that is not symmetric positive definite, or a bad
+        ``n``/``rho``/``tol``/``warm_start``.
     """
     muv = check_array(mu, "mu", ndim=2)
     B, d = muv.shape
-    Sig = check_array(Sigma, "Sigma", shape=(B, d, d))
+    Sig = check_covariance(Sigma, "Sigma")
+    if Sig.shape != (B, d, d):
+        raise ValueError(f"Sigma must have shape ({B}, {d}, {d}) to match mu; got {Sig.shape}")
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n < d:
         raise ValueError(f"n (the dimension of x in w = (x, y)) must be an integer with 1 <= n < d = {d}; got {n!r}")
-    rho = np.broadcast_to(np.asarray(rho, dtype=float), (B,)).copy()
-    if not np.all(np.isfinite(rho)) or np.any(rho < 0):
-        raise ValueError(f"rho must be finite non-negative numbers (the W2 radii); got {rho!r}")
-    tol, max_iter = _check_options(tol, max_iter, "exact")
-    rho_safe = np.where(rho > 0, rho, 1.0)
+    rho = check_radii(rho, B)
+    tol, max_iter = check_fw_options(tol, max_iter, "exact")
     Sig = symmetric_part(Sig)
     cholesky_or_raise(Sig, "Sigma")
-    S = Sig.copy()
+    G_warm = None if warm_start is None else check_array(warm_start, "warm_start", shape=(B, n, d - n))
+    return solve_batch_checked(Sig, n, rho, tol, max_iter, G_warm)
+
+
+def check_radii(rho, B: int) -> np.ndarray:
+    """``rho`` as B finite non-negative floats (one number broadcast, or B of them); else a ValueError."""
+    arr = np.asarray(rho, dtype=object) if not isinstance(rho, np.ndarray) else rho
+    flat = np.ravel(arr)
+    if arr.ndim > 1 or flat.dtype.kind in "USb" or not all(
+            isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) for v in flat):
+        raise ValueError(f"rho must be a number or {B} numbers (the W2 radii, >= 0); got {rho!r}")
+    out = np.broadcast_to(np.asarray(flat, dtype=float).reshape(arr.shape), (B,)).copy() if flat.size in (1, B) \
+        else None
+    if out is None:
+        raise ValueError(f"rho must be a number or {B} numbers (one per problem); got {flat.size}")
+    if not np.all(np.isfinite(out)) or np.any(out < 0):
+        raise ValueError(f"rho must be finite non-negative numbers (the W2 radii); got {rho!r}")
+    return out
+
+
+def _batch_oracle(Sig, n, G, rho, tr_xx, active):
+    """:func:`_oracle` for a stack (rho > 0 where ``active``); returns L (B, d, d)."""
+    B, d, _ = Sig.shape
+    m = d - n
+    if m == 1:
+        g = G[:, :, 0]
+        s2 = np.sum(g * g, axis=1)
+        sg = np.sqrt(s2)
+        U = np.where(s2[:, None] > 0, g / np.where(sg > 0, sg, 1.0)[:, None], np.eye(n)[0])[:, :, None]
+        sig2, Vs = s2[:, None], sg[:, None, None]
+    else:
+        U, sv, Vt = np.linalg.svd(G, full_matrices=False)
+        sig2, Vs = sv * sv, np.swapaxes(Vt, 1, 2) * sv[:, None, :]
+    r = U.shape[2]
+    lam = 1.0 + sig2
+    root = np.sqrt(lam)[:, None, :]
+    Z = np.zeros((B, d, 2 * r))
+    Z[:, :n, :r] = U
+    Z[:, :n, r:] = U / root
+    Z[:, n:, r:] = -Vs / root
+    SZ = Sig @ Z
+    ZSZ = np.sum(Z * SZ, axis=1)
+    s = np.clip(ZSZ[:, r:], 0.0, None)
+    block = n > r
+    if block:
+        lam = np.concatenate([lam, np.ones((B, 1))], axis=1)
+        s = np.concatenate([s, np.clip(tr_xx - np.sum(ZSZ[:, :r], axis=1), 0.0, None)[:, None]], axis=1)
+    lam1 = lam.max(axis=1)
+    delta = lam1[:, None] - lam
+    rho_s = np.where(active, rho, 1.0)
+    lo = np.clip(np.max(lam * np.sqrt(s) / rho_s[:, None] - delta, axis=1), 0.0, None)
+    hi = lam1 * np.sqrt(np.sum(s, axis=1)) / rho_s
+    lo = np.where(lo > 0, lo, hi * 1e-300)
+
+    def secular(t):
+        q = lam / (t[:, None] + delta)
+        w = s * q * q
+        phi = np.sum(w, axis=1)
+        dphi = -2.0 * np.sum(w / (t[:, None] + delta), axis=1)
+        return 1.0 / rho_s - phi**-0.5, 0.5 * phi**-1.5 * dphi
+
+    t = _batched_newton(secular, lo, hi, lo, 4 * np.finfo(float).eps * hi, active)
+    c = lam / (t[:, None] + delta)
+    c0 = c[:, r] if block else np.zeros(B)
+    e = np.concatenate([np.repeat(-c0[:, None], r, axis=1), c[:, :r]], axis=1)
+    Ze = Z * e[:, None, :]
+    AS = Ze @ np.swapaxes(SZ, 1, 2)
+    A = Ze @ np.swapaxes(Z, 1, 2)
+    if block:
+        AS[:, :n] += c0[:, None, None] * Sig[:, :n]
+        A[:, :n, :n] += c0[:, None, None] * np.eye(n)
+    return symmetric_part(Sig + AS + np.swapaxes(AS, 1, 2) + AS @ A)
+
+
+def _batch_gap(E, G, n):
+    Exy = E[:, :n, n:]
+    return (np.trace(E[:, :n, :n], axis1=1, axis2=2) - 2.0 * np.sum(G * Exy, axis=(1, 2))
+            + np.sum((G @ E[:, n:, n:]) * G, axis=(1, 2)))
+
+
+def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, G_warm=None) -> dict:
+    """:func:`wdr_frank_wolfe_batch` on validated inputs (``Sig`` (B, d, d) symmetric positive definite, ``rho`` (B,))."""
+    B, d, _ = Sig.shape
+    scale = np.array([unit_scale(S) for S in Sig])
+    Sg = Sig / scale[:, None, None]
+    rh = rho / np.sqrt(scale)
+    tr_xx = np.trace(Sg[:, :n, :n], axis1=1, axis2=2)
+    active = rho > 0
+    S = Sg.copy()
     G, obj = _batch_gain(S, n)
+    if G_warm is not None and active.any():
+        S1 = _batch_oracle(Sg, n, G_warm, rh, tr_xx, active)
+        G1, obj1 = _batch_gain(S1, n)
+        better = active & (obj1 > obj)
+        S = np.where(better[:, None, None], S1, S)
+        G = np.where(better[:, None, None], G1, G)
+        obj = np.where(better, obj1, obj)
     iters = np.zeros(B, dtype=int)
     gap = np.zeros(B)
-    converged = rho == 0.0
-    eye_n = np.broadcast_to(np.eye(n), (B, n, n))
-    trSig = np.trace(Sig, axis1=1, axis2=2)
-    eps4 = 4 * np.finfo(float).eps
+    converged = ~active
+    monitor = _Stall(B)
     for k in range(max_iter + 1):
         if converged.all():
             break
-        active = ~converged
-        # --- linear oracle (Algorithm 1), batched
-        U = np.concatenate([eye_n, -np.swapaxes(G, 1, 2)], axis=1)  # (B, d, n)
-        lam, V = np.linalg.eigh(np.swapaxes(U, 1, 2) @ U)
-        W = (U @ V) / np.sqrt(lam)[:, None, :]
-        BW = Sig @ W
-        M = symmetric_part(np.swapaxes(W, 1, 2) @ BW)
-        s = np.clip(np.diagonal(M, axis1=1, axis2=2), 0.0, None)
-        lam1, s1 = lam[:, -1], s[:, -1]
-        lo = lam1 * (1.0 + np.sqrt(s1) / rho_safe)
-        hi = lam1 * (1.0 + np.sqrt(trSig) / rho_safe)
-
-        def secular(gamma):
-            c = lam / (gamma[:, None] - lam)
-            phi = np.sum(s * c**2, axis=1)
-            dphi = -2.0 * np.sum(s * c**2 / (gamma[:, None] - lam), axis=1)
-            return 1.0 / rho_safe - phi**-0.5, 0.5 * phi**-1.5 * dphi
-
-        gamma = _batched_newton(secular, lo, hi, lo, eps4 * hi, active)
-        c = lam / (gamma[:, None] - lam)
-        Wc = W * c[:, None, :]
-        WcBt = Wc @ np.swapaxes(BW, 1, 2)
-        L = symmetric_part(Sig + WcBt + np.swapaxes(WcBt, 1, 2) + Wc @ M @ np.swapaxes(Wc, 1, 2))
+        todo = ~converged
+        L = _batch_oracle(Sg, n, G, rh, tr_xx, todo)
         E = L - S
-        gap = np.einsum("bij,bjk,bki->b", np.swapaxes(U, 1, 2), E, U)
-        newly = active & (gap <= tol * obj)
-        converged |= newly
-        active = ~converged
-        if not active.any() or k == max_iter:
+        gap = np.where(todo, _batch_gap(E, G, n), gap)
+        converged |= todo & (gap <= tol * obj)
+        todo = ~converged
+        todo &= ~monitor.stalled(k, gap, tol * obj, max_iter, todo)
+        if not todo.any() or k == max_iter:
             break
-        # --- exact line search, batched
-        Ly = np.linalg.cholesky(S[:, n:, n:])
-        LiE = np.linalg.solve(Ly, E[:, n:, n:])
-        kappa, Wy = np.linalg.eigh(symmetric_part(np.linalg.solve(Ly, np.swapaxes(LiE, 1, 2))))
-        Vy = np.linalg.solve(np.swapaxes(Ly, 1, 2), Wy)
-        P = S[:, :n, n:] @ Vy
-        Qm = E[:, :n, n:] @ Vy
-        p, r, q = np.sum(P * P, axis=1), np.sum(P * Qm, axis=1), np.sum(Qm * Qm, axis=1)
-        trE = np.trace(E[:, :n, :n], axis1=1, axis2=2)
-
-        def slope(a):
-            den = 1.0 + a[:, None] * kappa
-            num = p + 2 * a[:, None] * r + a[:, None] ** 2 * q
-            t1 = (2 * r + 2 * a[:, None] * q) * den - kappa * num
-            return trE - np.sum(t1 / den**2, axis=1), -np.sum((2 * q * den**2 - 2 * kappa * t1) / den**3, axis=1)
-
-        zeros, ones = np.zeros(B), np.ones(B)
-        s1_, _ = slope(ones)
-        s0_, _ = slope(zeros)
-        interior = active & (s1_ < 0) & (s0_ > 0)
-        alpha = np.where(s1_ >= 0, 1.0, 0.0)
-        if interior.any():
-            alpha = np.where(interior, _batched_newton(slope, zeros, ones, zeros, 1e-15, interior), alpha)
-        alpha = np.where(active, alpha, 0.0)
+        alpha = _batch_exact_alpha(S, E, n, todo)
         S = symmetric_part(S + alpha[:, None, None] * E)
         G_new, obj_new = _batch_gain(S, n)
-        G = np.where(active[:, None, None], G_new, G)
-        obj = np.where(active, obj_new, obj)
-        iters += active
-    return {"S": S, "G": G, "objective": obj, "gap": np.clip(gap, 0.0, None), "iterations": iters,
-            "converged": converged}
+        G = np.where(todo[:, None, None], G_new, G)
+        obj = np.where(todo, obj_new, obj)
+        iters += todo
+    return {"S": S * scale[:, None, None], "G": G, "objective": obj * scale, "gap": np.clip(gap, 0.0, None) * scale,
+            "iterations": iters, "converged": converged}
+
+
+def _batch_exact_alpha(S, E, n, todo):
+    """The exact line-search steps of a stack (0 where not ``todo``)."""
+    B = S.shape[0]
+    Ly = np.linalg.cholesky(S[:, n:, n:])
+    LiE = np.linalg.solve(Ly, E[:, n:, n:])
+    kappa, Wy = np.linalg.eigh(symmetric_part(np.linalg.solve(Ly, np.swapaxes(LiE, 1, 2))))
+    Vy = np.linalg.solve(np.swapaxes(Ly, 1, 2), Wy)
+    P = S[:, :n, n:] @ Vy
+    Qm = E[:, :n, n:] @ Vy
+    p, r, q = np.sum(P * P, axis=1), np.sum(P * Qm, axis=1), np.sum(Qm * Qm, axis=1)
+    trE = np.trace(E[:, :n, :n], axis1=1, axis2=2)
+
+    def slope(a):
+        den = 1.0 + a[:, None] * kappa
+        num = p + 2 * a[:, None] * r + a[:, None] ** 2 * q
+        t1 = (2 * r + 2 * a[:, None] * q) * den - kappa * num
+        return trE - np.sum(t1 / den**2, axis=1), -np.sum((2 * q * den**2 - 2 * kappa * t1) / den**3, axis=1)
+
+    zeros, ones = np.zeros(B), np.ones(B)
+    s1_, _ = slope(ones)
+    s0_, _ = slope(zeros)
+    interior = todo & (s1_ < 0) & (s0_ > 0)
+    alpha = np.where(s1_ >= 0, 1.0, 0.0)
+    if interior.any():
+        alpha = np.where(interior, _batched_newton(slope, zeros, ones, zeros, 1e-15, interior), alpha)
+    return np.where(todo, alpha, 0.0)
+
+
+class _Stall:
+    r"""Stops a problem early when its linear rate cannot reach the tolerance within ``max_iter``.
+
+    The certified gap :math:`g_k` of Frank-Wolfe with exact line search falls linearly but not
+    monotonically, so the rule watches its running minimum :math:`\bar g_k`: every :data:`STALL_WINDOW`
+    iterations from :data:`STALL_START` on, with :math:`q = (\bar g_k / \bar g_{k-w})^{1/w}`, a problem
+    with :math:`q \ge 1` (no progress in a whole window) or :math:`k + \log(\mathrm{tol}\,f / \bar g_k) /
+    \log q / 3 >` ``max_iter`` (even 3x that rate would reach the limit first) is stopped, with status ``max_iter`` and its
+    certificate still valid, instead of running to the limit.
+    """
+
+    def __init__(self, B):
+        self.prev = np.full(B, np.inf)
+        self.best = np.full(B, np.inf)
+
+    def stalled(self, k, gap, target, max_iter, todo):
+        self.best = np.where(todo, np.minimum(self.best, gap), self.best)
+        out = np.zeros_like(todo)
+        if k < STALL_START - STALL_WINDOW or k % STALL_WINDOW:
+            return out
+        if k >= STALL_START:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                b = np.clip(self.best, 1e-300, None)
+                q = (b / self.prev) ** (1.0 / STALL_WINDOW)
+                need = np.log(np.clip(target, 1e-300, None) / b) / np.log(q)
+            out = todo & np.isfinite(self.prev) & ((q >= 1.0) | (k + need / STALL_SLACK > max_iter))
+        self.prev = np.where(todo, self.best, self.prev)
+        return out
+
+
+def stall_check(k: int, gap: float, state: list, target: float, max_iter: int) -> bool:
+    """:class:`_Stall` for one problem; ``state`` is ``[previous checkpoint's minimum, running minimum]``."""
+    state[1] = min(state[1], gap)
+    if k < STALL_START - STALL_WINDOW or k % STALL_WINDOW:
+        return False
+    prev, best = state
+    state[0] = best
+    if k >= STALL_START and math.isfinite(prev) and best > 0 and prev > 0:
+        q = (best / prev) ** (1.0 / STALL_WINDOW)
+        if q >= 1.0 or k + math.log(max(target, 1e-300) / best) / math.log(q) / STALL_SLACK > max_iter:
+            return True
+    return False
 
 
 def _batch_gain(S: np.ndarray, n: int):

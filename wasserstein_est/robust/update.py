@@ -34,15 +34,18 @@ KL-robust (Levy and Nikoukhah 2013; Zorzi 2017's ``rkalman.m`` with :math:`\tau 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import brentq
 
+from .._validation import check_array
 from ..distributions import Gaussian
+from ..errors import SolverFailedError, WDRFallbackWarning
 from ..kalman import _check_pair, kalman_step
-from ..linalg import symmetric_part
-from .frank_wolfe import DEFAULT_MAX_ITER, DEFAULT_TOL, check_nonnegative, wdr_frank_wolfe
+from ..linalg import cholesky_or_raise, symmetric_part
+from .frank_wolfe import DEFAULT_MAX_ITER, DEFAULT_TOL, check_fw_options, check_nonnegative, solve_checked
 
 METHODS = ("frank-wolfe", "sdp")
 
@@ -85,6 +88,50 @@ def nominal_joint(prior: Gaussian, meas) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([x, C @ x]), symmetric_part(Sigma)
 
 
+UNCONVERGED = ("sdp", "raise")
+_FW_OPTIONS = ("tol", "max_iter", "step", "warm_start")
+
+
+def check_wdr_options(method, options: dict, unconverged) -> dict:
+    """Validate :func:`wdr_update`'s method-specific options once; the Frank-Wolfe options with defaults filled in.
+
+    Parameters
+    ----------
+    method : str
+        ``"frank-wolfe"`` or ``"sdp"``.
+    options : dict
+        The keywords given: ``tol``, ``max_iter``, ``step``, ``warm_start`` (Frank-Wolfe) and ``solver`` (SDP),
+        ``None`` for not given.
+    unconverged : str
+        ``"sdp"`` or ``"raise"``.
+
+    Returns
+    -------
+    dict
+        ``tol``, ``max_iter``, ``step``, ``solver``.
+
+    Raises
+    ------
+    ValueError
+        An unknown method or ``unconverged``, an option of the other method (it would be ignored), or a bad value.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be 'frank-wolfe' or 'sdp'; got {method!r}")
+    if unconverged not in UNCONVERGED:
+        raise ValueError(f"unconverged must be 'sdp' (solve the SDP instead) or 'raise'; got {unconverged!r}")
+    given = {k for k, v in options.items() if v is not None}
+    if method == "sdp" and given & set(_FW_OPTIONS):
+        raise ValueError(f"{', '.join(sorted(given & set(_FW_OPTIONS)))}: Frank-Wolfe option(s), which "
+                         "method='sdp' would ignore; drop them or use method='frank-wolfe'")
+    if method == "frank-wolfe" and "solver" in given:
+        raise ValueError("solver is an option of method='sdp' (the cvxpy solver); Frank-Wolfe would ignore it")
+    tol = DEFAULT_TOL if options.get("tol") is None else options["tol"]
+    max_iter = DEFAULT_MAX_ITER if options.get("max_iter") is None else options["max_iter"]
+    step = "exact" if options.get("step") is None else options["step"]
+    tol, max_iter = check_fw_options(tol, max_iter, step)
+    return {"tol": tol, "max_iter": max_iter, "step": step, "solver": options.get("solver") or "CLARABEL"}
+
+
 def wdr_update(
     prior: Gaussian,
     meas,
@@ -92,10 +139,12 @@ def wdr_update(
     rho: float,
     *,
     method: str = "frank-wolfe",
-    tol: float = DEFAULT_TOL,
-    max_iter: int = DEFAULT_MAX_ITER,
-    step: str = "exact",
-    solver: str = "CLARABEL",
+    tol: float | None = None,
+    max_iter: int | None = None,
+    step: str | None = None,
+    warm_start=None,
+    solver: str | None = None,
+    unconverged: str = "sdp",
 ) -> RobustStep:
     r"""Wasserstein distributionally robust measurement update (the WKF step; see the module docstring).
 
@@ -110,10 +159,17 @@ def wdr_update(
     method : {"frank-wolfe", "sdp"}
         :func:`~wasserstein_est.robust.frank_wolfe.wdr_frank_wolfe` (NumPy) or
         :func:`~wasserstein_est.programs.wdr_sdp.solve_wdr_sdp` (cvxpy).
-    tol, max_iter, step
-        Frank-Wolfe options.
-    solver : str
-        SDP solver name (``method="sdp"``).
+    tol, max_iter, step, warm_start
+        Frank-Wolfe options (defaults 1e-12, 10000, "exact", none); ``warm_start`` is a gain (n, m),
+        e.g. the previous step's ``.gain``.  Given with ``method="sdp"`` they raise (they would be ignored).
+    solver : str, optional
+        SDP solver name (``method="sdp"``; default "CLARABEL").
+    unconverged : {"sdp", "raise"}
+        What a Frank-Wolfe solve that ends above its tolerance (certified relative gap > ``tol``) does:
+        ``"sdp"`` (default) solves the SDP instead, warns with
+        :class:`~wasserstein_est.errors.WDRFallbackWarning` and sets ``status`` to ``"sdp fallback"``
+        (``extras["frank_wolfe"]`` keeps the gap and iterations); ``"raise"`` raises
+        :class:`~wasserstein_est.errors.SolverFailedError`.  An unconverged answer is never returned.
 
     Returns
     -------
@@ -124,10 +180,10 @@ def wdr_update(
     Raises
     ------
     ValueError
-        On mismatched dimensions, a bad ``y``/``rho``/``method``, or a
+        On mismatched dimensions, a bad ``y``/``rho``/``method``/option, an option of the other method, or a
         nominal covariance that is not positive definite.
     SolverFailedError
-        If ``method="sdp"`` and the solver fails.
+        If the SDP fails, or Frank-Wolfe does not converge with ``unconverged="raise"``.
 
     Examples
     --------
@@ -148,23 +204,60 @@ def wdr_update(
     _check_pair(prior, meas)
     yv = meas.check_y(y)
     rho_f = check_nonnegative(rho, "rho", "the W2 radius")
-    if method not in METHODS:
-        raise ValueError(f"method must be 'frank-wolfe' or 'sdp'; got {method!r}")
+    opts = check_wdr_options(method, {"tol": tol, "max_iter": max_iter, "step": step, "warm_start": warm_start,
+                                      "solver": solver}, unconverged)
+    G_warm = None
+    if warm_start is not None:
+        G_warm = check_array(warm_start, "warm_start", shape=(prior.dim, meas.dim_meas))
     mu, Sigma = nominal_joint(prior, meas)
-    n = prior.dim
+    cholesky_or_raise(Sigma, "the nominal joint covariance [P, PC^T; CP, CPC^T + R]", indexed=False)
+    return wdr_step(prior.mean, mu, Sigma, yv, rho_f, method, opts, G_warm, unconverged)
+
+
+def wdr_step(x, mu, Sigma, y, rho: float, method: str, opts: dict, G_warm, unconverged: str) -> RobustStep:
+    r"""The WKF update on validated arrays: the nominal joint ``mu``, ``Sigma`` (positive definite) and ``y``.
+
+    No checks (for loops that built the arrays themselves, e.g. :func:`~wasserstein_est.filtering.run_filter`);
+    see :func:`wdr_update` for the parameters (``opts`` from :func:`check_wdr_options`).
+
+    Returns
+    -------
+    RobustStep
+
+    Raises
+    ------
+    SolverFailedError
+        As :func:`wdr_update`.
+    """
+    n = x.shape[0]
+    extras: dict = {}
+    res = None
     if method == "frank-wolfe":
-        res = wdr_frank_wolfe(mu, Sigma, n, rho_f, tol=tol, max_iter=max_iter, step=step)
-        G, cov, status = res.G, res.posterior_cov, res.status
+        res = solve_checked(mu, Sigma, n, rho, opts["tol"], opts["max_iter"], opts["step"], G_warm, record=False)
         extras = {"S": res.S, "objective": res.objective, "gap": res.gap, "iterations": res.iterations}
-    else:
+        if res.status == "max_iter":
+            fw = {"gap": res.gap, "relative_gap": res.relative_gap, "iterations": res.iterations}
+            if unconverged == "raise":
+                raise SolverFailedError(
+                    f"Frank-Wolfe did not converge: relative duality gap {res.relative_gap:.3g} > tol = "
+                    f"{opts['tol']:g} after {res.iterations} iterations (rho = {rho:g}); raise max_iter, or "
+                    "pass unconverged='sdp' to solve the SDP instead", "max_iter")
+            warnings.warn(f"Frank-Wolfe stopped at relative gap {res.relative_gap:.3g} > tol = {opts['tol']:g} "
+                          f"({res.iterations} iterations, rho = {rho:g}); solved the SDP instead",
+                          WDRFallbackWarning, stacklevel=3)
+            res = None
+            extras = {"frank_wolfe": fw}
+    if res is None:
         from ..programs.wdr_sdp import solve_wdr_sdp
 
-        res = solve_wdr_sdp(mu, Sigma, n, rho_f, solver=solver)
-        G, status = res.G, res.status
-        cov = symmetric_part(res.S[:n, :n] - G @ res.S[n:, :n])
-        extras = {"S": res.S, "objective": res.objective, "timings": res.timings}
-    innovation = yv - mu[n:]
-    mean = prior.mean + G @ innovation
+        sdp = solve_wdr_sdp(mu, Sigma, n, rho, solver=opts["solver"])
+        G, S, status = sdp.G, sdp.S, sdp.status if method == "sdp" else "sdp fallback"
+        extras.update({"S": S, "objective": sdp.objective, "timings": sdp.timings})
+    else:
+        G, S, status = res.G, res.S, res.status
+    cov = symmetric_part(S[:n, :n] - G @ S[n:, :n])
+    innovation = y - mu[n:]
+    mean = x + G @ innovation
     return RobustStep(Gaussian._trusted(mean, cov), G, status, _nominal_loglik(innovation, Sigma[n:, n:]), extras)
 
 

@@ -2,7 +2,8 @@ r"""Monte Carlo campaigns of the robust-filter experiment on the generic engine.
 
 :func:`run_campaign` runs :func:`campaign_trial` (one trial of
 :func:`~.experiment.trial`, every setting, filter and grid value) through
-:func:`wasserstein_est.experiments.campaign.run_campaign`: serial, local worker
+:func:`wasserstein_est.experiments.campaign.run_campaign`, in lockstep blocks of up to :data:`BLOCK`
+trials per task (:func:`campaign_block`; at least one block per worker): serial, local worker
 processes or a Dask scheduler, a results folder that is never overwritten,
 validated ``--resume``, Ctrl-C without a half-done trial (see that module).
 Trial ``t`` draws its trajectories from ``SeedSequence([seed, t])`` only, so the
@@ -17,10 +18,14 @@ JSON, and the paper's 500 trials with both 11-point grids about 0.8 GB.
 from __future__ import annotations
 
 from ..campaign import CampaignError, CampaignInterrupted, read_trials, run_campaign as _run_campaign
-from .experiment import SETTINGS, RobustConfig, trial
+from .experiment import SETTINGS, RobustConfig, trials_block
 
-__all__ = ["CampaignError", "CampaignInterrupted", "SIGNIFICANT", "campaign_trial", "read_trials", "run_campaign",
-           "validate_record"]
+#: Trials per task: each worker runs its trials in lockstep blocks of at most this many (the covariance
+#: recursions are shared by the block; a block's records take ~1.6 MB each in memory at the paper's grids).
+BLOCK = 50
+
+__all__ = ["BLOCK", "CampaignError", "CampaignInterrupted", "SIGNIFICANT", "campaign_block", "campaign_trial",
+           "read_trials", "run_campaign", "validate_record"]
 
 #: Significant digits of the stored per-step errors.
 SIGNIFICANT = 7
@@ -28,6 +33,38 @@ SIGNIFICANT = 7
 
 def _round(values: list) -> list:
     return [float(f"{v:.{SIGNIFICANT}g}") for v in values]
+
+
+def _rounded(rec: dict) -> dict:
+    for per in rec["errors"].values():
+        per["kf"] = _round(per["kf"])
+        for filt in ("wkf", "kl", "kl_filtered"):
+            per[filt] = {k: _round(v) for k, v in per[filt].items()}
+    return rec
+
+
+def campaign_block(config: RobustConfig, trial_ids: list) -> list[dict]:
+    """:func:`~.experiment.trials_block` with the errors rounded to :data:`SIGNIFICANT` digits (JSON-ready).
+
+    Parameters
+    ----------
+    config : RobustConfig
+    trial_ids : list of int
+
+    Returns
+    -------
+    list of dict
+        One record per trial, as :func:`campaign_trial`'s.
+
+    Raises
+    ------
+    CampaignError
+        If a filter cannot be run as configured (e.g. a Frank-Wolfe solve that does not converge).
+    """
+    try:
+        return [_rounded(r) for r in trials_block(config, trial_ids)]
+    except ValueError as exc:
+        raise CampaignError(str(exc)) from None
 
 
 def campaign_trial(config: RobustConfig, t: int) -> dict:
@@ -45,12 +82,7 @@ def campaign_trial(config: RobustConfig, t: int) -> dict:
         ``{"trial_id", "errors": {setting: {"kf": [T], "wkf": {rho: [T]}, "kl": {c: [T]},
         "kl_filtered": {c: [T]}}}, "wkf_info": {...}}``.
     """
-    rec = trial(config, t)
-    for per in rec["errors"].values():
-        per["kf"] = _round(per["kf"])
-        for filt in ("wkf", "kl", "kl_filtered"):
-            per[filt] = {k: _round(v) for k, v in per[filt].items()}
-    return rec
+    return campaign_block(config, [t])[0]
 
 
 def validate_record(config: RobustConfig, rec: dict) -> None:
@@ -127,4 +159,5 @@ def run_campaign(config: RobustConfig, out, *, trials: int = 1, workers: int = 1
     if bad or not config.settings:
         raise CampaignError(f"settings must be a non-empty subset of {', '.join(known)}; got {', '.join(bad) or 'none'}")
     return _run_campaign(config, campaign_trial, trials, out, workers=workers, scheduler=scheduler, resume=resume,
-                         force=force, validate=validate_record, progress=progress, notify=notify)
+                         force=force, validate=validate_record, progress=progress, notify=notify,
+                         block_fn=campaign_block, block_size=BLOCK)

@@ -40,6 +40,7 @@ import numpy as np
 
 from ...distributions import Gaussian
 from ...measurement import LinearMeasurement
+from ...robust.frank_wolfe import DEFAULT_MAX_ITER
 from ...robust.update import kl_inflation, wdr_update
 
 A_NOMINAL = np.array([[0.9802, 0.0196], [0.0, 0.9802]])
@@ -172,59 +173,130 @@ def run_kf_batch(ys: np.ndarray) -> np.ndarray:
     return out
 
 
-def run_kl_batch(ys: np.ndarray, y0: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`run_kl` for B trajectories (ys (B, T, 1), y0 (B, 1)) and tolerances c (B,): (B, T, 2) twice."""
-    from ...robust.update import kl_inflation_batch
+def run_kl_batch(ys: np.ndarray, y0: np.ndarray, c, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`run_kl` for B trajectories (ys (B, T, 1), y0 (B, 1)) and tolerances c (B,): (B, T, 2) twice.
 
+    As in :func:`run_wkf_batch`, the covariance recursion (the inflation and the gains) depends on the
+    tolerance alone: it runs once per distinct ``c`` (``cache`` keeps it across calls), then the means
+    per trajectory.
+    """
     B, T, _ = ys.shape
-    C, R = C_NOMINAL, R_NOMINAL
+    c = np.broadcast_to(np.asarray(c, dtype=float), (B,))
+    tols, which = np.unique(c, return_inverse=True)
+    key = ("kl", tuple(tols.tolist()), T)
+    if cache is not None and key in cache:
+        gains = cache[key]
+    else:
+        gains = _kl_gains(tols, T)
+        if cache is not None:
+            cache[key] = gains
+    C = C_NOMINAL
     seq = np.concatenate([y0[:, None, :], ys], axis=1)
-    x, V = np.zeros((B, 2)), np.broadcast_to(np.eye(2), (B, 2, 2)).copy()
+    x = np.zeros((B, 2))
     pred, filt = np.empty((B, T, 2)), np.empty((B, T, 2))
     for t in range(T + 1):
-        S = C @ V @ C.T + R
-        K = np.swapaxes(np.linalg.solve(S, C @ V), 1, 2)
+        K = gains[t][which]
         xf = x + np.einsum("bij,bj->bi", K, seq[:, t] - x @ C.T)
-        Pf = V - K @ S @ np.swapaxes(K, 1, 2)
         if t >= 1:
             filt[:, t - 1] = xf
         if t == T:
             break
-        x, P = xf @ A_NOMINAL.T, A_NOMINAL @ Pf @ A_NOMINAL.T + Q_NOMINAL
-        V, _ = kl_inflation_batch(0.5 * (P + np.swapaxes(P, 1, 2)), c)
+        x = xf @ A_NOMINAL.T
         pred[:, t] = x
     return pred, filt
 
 
-def run_wkf_batch(ys: np.ndarray, rho, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`run_wkf` for B trajectories and radii rho (B,) in lockstep (:func:`wdr_frank_wolfe_batch`).
+def _kl_gains(tols: np.ndarray, T: int) -> list:
+    """The KL filter's Kalman gains of the inflated priors, per step (T + 1) and tolerance (``rkalman.m``'s recursion)."""
+    from ...robust.update import kl_inflation_batch
 
-    Returns the estimates (B, T, 2), the Frank-Wolfe iterations and the steps that hit ``max_iter`` per
-    trajectory (B,) each.
+    K_ = tols.shape[0]
+    C, R = C_NOMINAL, R_NOMINAL
+    V = np.broadcast_to(np.eye(2), (K_, 2, 2)).copy()
+    gains = []
+    for t in range(T + 1):
+        S = C @ V @ C.T + R
+        K = np.swapaxes(np.linalg.solve(S, C @ V), 1, 2)
+        gains.append(K)
+        if t == T:
+            break
+        Pf = V - K @ S @ np.swapaxes(K, 1, 2)
+        P = A_NOMINAL @ Pf @ A_NOMINAL.T + Q_NOMINAL
+        V, _ = kl_inflation_batch(0.5 * (P + np.swapaxes(P, 1, 2)), tols)
+    return gains
+
+
+def run_wkf_batch(ys: np.ndarray, rho, tol: float, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`run_wkf` for B trajectories and radii rho (B,) in lockstep.
+
+    The covariance recursion of the Wasserstein filter does not depend on the data (the gain and the
+    least-favorable covariance are functions of the predicted covariance alone), so at each step the
+    problems with the same radius and the same predicted covariance, bit for bit, are one problem:
+    :func:`~wasserstein_est.robust.frank_wolfe.solve_batch_checked` solves the distinct ones (in this
+    experiment one per radius) warm-started from the previous step's gains, and only the means are
+    updated per trajectory.  The numbers are those of solving every problem, bit for bit.  ``cache``
+    (a dict) carries the solved sequences across calls with the same radii (the settings of a block).
+
+    Returns the estimates (B, T, 2), the Frank-Wolfe iterations per trajectory (B,) (of the shared
+    solves) and the count of steps that did not converge (B,): always 0, since an unconverged step
+    raises.
+
+    Raises
+    ------
+    ValueError
+        If a Frank-Wolfe solve ends above its tolerance (e.g. a radius far beyond the covariance's
+        scale): its answer is not used.
     """
-    from ...robust.frank_wolfe import wdr_frank_wolfe_batch
+    from ...robust.frank_wolfe import solve_batch_checked
 
     B, T, _ = ys.shape
-    C, R = C_NOMINAL, R_NOMINAL
-    x, P = np.zeros((B, 2)), np.broadcast_to(np.eye(2), (B, 2, 2)).copy()
+    rho = np.broadcast_to(np.asarray(rho, dtype=float), (B,))
+    radii, which = np.unique(rho, return_inverse=True)
+    key = (tuple(radii.tolist()), T, tol)
+    if cache is not None and key in cache:
+        gains, fw_iters = cache[key]
+    else:
+        gains, fw_iters = _wkf_gains(radii, T, tol, solve_batch_checked)
+        if cache is not None:
+            cache[key] = (gains, fw_iters)
+    C = C_NOMINAL
+    x = np.zeros((B, 2))
     out = np.empty((B, T, 2))
-    iters = np.zeros(B, dtype=int)
-    unconverged = np.zeros(B, dtype=int)
     for t in range(T):
-        x, P = x @ A_NOMINAL.T, A_NOMINAL @ P @ A_NOMINAL.T + Q_NOMINAL
+        x = x @ A_NOMINAL.T
+        G = gains[t][which]  # (B, 2, 1)
+        x = x + np.einsum("bij,bj->bi", G, ys[:, t] - x @ C.T)
+        out[:, t] = x
+    return out, fw_iters[which], np.zeros(B, dtype=int)
+
+
+def _wkf_gains(radii: np.ndarray, T: int, tol: float, solve) -> tuple[list, np.ndarray]:
+    """The WKF's gains per step for each radius (the data-free covariance recursion from N(0, I))."""
+    K = radii.shape[0]
+    C, R = C_NOMINAL, R_NOMINAL
+    P = np.broadcast_to(np.eye(2), (K, 2, 2)).copy()
+    G = None
+    gains, iters = [], np.zeros(K, dtype=int)
+    for t in range(T):
+        P = A_NOMINAL @ P @ A_NOMINAL.T + Q_NOMINAL
         PCt = P @ C.T
         Sigma = np.concatenate([np.concatenate([P, PCt], axis=2),
                                 np.concatenate([np.swapaxes(PCt, 1, 2), C @ PCt + R], axis=2)], axis=1)
-        mu = np.concatenate([x, x @ C.T], axis=1)
-        res = wdr_frank_wolfe_batch(mu, Sigma, 2, rho, tol=tol)
+        Sigma = 0.5 * (Sigma + np.swapaxes(Sigma, 1, 2))
+        res = solve(Sigma, 2, radii, tol, DEFAULT_MAX_ITER, G)
+        if not res["converged"].all():
+            j = int(np.argmin(res["converged"]))
+            rel = res["gap"][j] / res["objective"][j]
+            raise ValueError(f"the Wasserstein filter's Frank-Wolfe solve did not converge at step {t} for rho = "
+                             f"{radii[j]:g} (relative gap {rel:.3g} > fw_tol = {tol:g} after "
+                             f"{res['iterations'][j]} iterations): its answer is not used; use radii nearer the "
+                             "covariance's scale (the paper's are 0.1 ... 0.2)")
         S, G = res["S"], res["G"]
         iters += res["iterations"]
-        unconverged += ~res["converged"]
-        x = x + np.einsum("bij,bj->bi", G, ys[:, t] - mu[:, 2:])
         P = S[:, :2, :2] - G @ S[:, 2:, :2]
         P = 0.5 * (P + np.swapaxes(P, 1, 2))
-        out[:, t] = x
-    return out, iters, unconverged
+        gains.append(G)
+    return gains, iters
 
 
 def trials_block(config: RobustConfig, trial_ids) -> list[dict]:
@@ -238,6 +310,7 @@ def trials_block(config: RobustConfig, trial_ids) -> list[dict]:
     streams = [np.random.SeedSequence([config.seed, i]).spawn(len(SETTINGS)) for i in ids]
     records = [{"trial_id": i, "errors": {}, "wkf_info": {}} for i in ids]
     rhos, cs = [float(r) for r in config.rhos], [float(c) for c in config.cs]
+    cache: dict = {}  # the data-free covariance recursions, shared by the settings
     with threadpool_limits(1):
         for k, (name, coeff, tv) in enumerate(SETTINGS):
             if name not in config.settings:
@@ -251,10 +324,12 @@ def trials_block(config: RobustConfig, trial_ids) -> list[dict]:
                 return np.sum((np.tile(xs, (est.shape[0] // B, 1, 1)) - est) ** 2, axis=2)
 
             e_kf = err(run_kf_batch(ys))
-            est, iters, unconv = run_wkf_batch(np.tile(ys, (len(rhos), 1, 1)), np.repeat(rhos, B), config.fw_tol)
+            est, iters, unconv = run_wkf_batch(np.tile(ys, (len(rhos), 1, 1)), np.repeat(rhos, B), config.fw_tol,
+                                               cache)
             e_w = err(est).reshape(len(rhos), B, -1)
             iters, unconv = iters.reshape(len(rhos), B), unconv.reshape(len(rhos), B)
-            pred, filt = run_kl_batch(np.tile(ys, (len(cs), 1, 1)), np.tile(y0, (len(cs), 1)), np.repeat(cs, B))
+            pred, filt = run_kl_batch(np.tile(ys, (len(cs), 1, 1)), np.tile(y0, (len(cs), 1)), np.repeat(cs, B),
+                                      cache)
             e_kl, e_klf = err(pred).reshape(len(cs), B, -1), err(filt).reshape(len(cs), B, -1)
             for b, rec in enumerate(records):
                 rec["errors"][name] = {
