@@ -46,7 +46,7 @@ def test_malformed_files_name_file_and_field(tmp_path):
         ({k: v for k, v in good.items() if k != "Sigma"}, r"bad\.json: missing field\(s\) Sigma"),
         ({**good, "schema": "x"}, r"field 'schema' must be"),
         ({**good, "reference": {"objective_lower": 2.0, "objective_upper": 1.0, "method": "m"}},
-         r"need 0 < objective_lower <= objective_upper"),
+         r"need numbers 0 < objective_lower <= objective_upper"),
         ({**good, "n": 10}, r"1 <= n < d = 10"),
     ]
     for data, match in cases:
@@ -58,6 +58,49 @@ def test_malformed_files_name_file_and_field(tmp_path):
     f.write_text("{not json")
     with pytest.raises(we.ProblemFileError, match=r"cannot read JSON"):
         we.load_robust_problem(f)
+
+
+# Issue 19: each of these was accepted (converted or passed through); each is now refused naming the field.
+MALFORMED = [
+    ("rho_string", {"rho": "0.1"}, r"rho must be a non-negative number .*got str '0.1'"),
+    ("rho_true", {"rho": True}, r"rho must be a non-negative number .*got bool True"),
+    ("lower_bool", {"reference": {"objective_lower": True, "objective_upper": 2.0, "method": "m"}},
+     r"need numbers 0 < objective_lower"),
+    ("upper_bool", {"reference": {"objective_lower": 1.0, "objective_upper": True, "method": "m"}},
+     r"need numbers 0 < objective_lower"),
+    ("reference_bool", {"reference": True}, r"field 'reference' must be an object"),
+    ("method_int", {"reference": {"objective_lower": 1.0, "objective_upper": 2.0, "method": 3}},
+     r"field 'reference.method' must be a non-empty string"),
+    ("tags_string", {"tags": "abc"}, r"field 'tags' must be a list of non-empty strings"),
+    ("tags_dict", {"tags": {"a": 1}}, r"field 'tags' must be a list of non-empty strings"),
+    ("name_empty", {"name": ""}, r"field 'name' must be a non-empty one-line string"),
+    ("name_null", {"name": None}, r"field 'name' must be a non-empty one-line string.*None"),
+    ("name_int", {"name": 5}, r"field 'name' must be a non-empty one-line string.*got 5"),
+    ("name_newline", {"name": "a\nb"}, r"field 'name' must be a non-empty one-line string"),
+    ("description_null", {"description": None}, r"field 'description' must be a string"),
+]
+
+
+@pytest.mark.parametrize("label, change, match", MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_malformed_field_classes_are_refused(tmp_path, label, change, match):
+    good = json.loads((DEFAULT_DIR / "paper_d10.json").read_text())
+    f = tmp_path / f"{label}.json"
+    f.write_text(json.dumps({**good, **change}))
+    with pytest.raises(we.ProblemFileError, match=rf"{label}\.json: .*" + match):
+        we.load_robust_problem(f)
+
+
+def test_duplicate_names_and_duplicate_keys_are_refused(tmp_path):
+    text = (DEFAULT_DIR / "paper_d10.json").read_text()
+    (tmp_path / "a.json").write_text(text)
+    (tmp_path / "b.json").write_text(text)
+    with pytest.raises(we.ProblemFileError, match=r"b\.json: name 'paper_d10' is also the name of .*a\.json"):
+        we.load_robust_suite(tmp_path)
+    dup = tmp_path / "dup" / "c.json"
+    dup.parent.mkdir()
+    dup.write_text(text[:-1].rstrip().rstrip("}") + ', "rho": 0.2}')
+    with pytest.raises(we.ProblemFileError, match=r"c\.json: field 'rho' appears twice"):
+        we.load_robust_problem(dup)
 
 
 def test_installed_robust_suite_is_found_from_another_cwd_and_equals_the_repository_files(monkeypatch, tmp_path):

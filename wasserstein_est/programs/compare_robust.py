@@ -42,11 +42,21 @@ from ..robust.problems import RobustProblem
 SDP_SOLVERS = ("CLARABEL", "SCS", "CVXOPT", "MOSEK")
 #: Interior-point solvers and the largest instance dimension d they are run on.
 IPM_MAX_DIM = {"CLARABEL": 20, "CVXOPT": 20, "MOSEK": 20}
+#: Robust instances larger than this are refused by size (measured at d = 100: 68 s for the
+#: Frank-Wolfe reference and row alone, on the loaded 2-core machine).
+MAX_DIM = 50
 #: Frank-Wolfe tolerance of the reference gain.
 REFERENCE_TOL = 1e-14
 REFERENCE_KIND = "wdr_certified"
 #: Clarabel's options when it ends "optimal_inaccurate" at CLARABEL_TIGHT (its default tolerances).
 CLARABEL_FALLBACK = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8}
+#: CVXOPT's tolerances: at its defaults (1e-7) it says "optimal" 2.5e-7 relative off on filter_d3_rho0.1.
+CVXOPT_TIGHT = {"abstol": 1e-9, "reltol": 1e-9, "feastol": 1e-9}
+#: SDP rows are skipped when rho^2 exceeds this multiple of tr(Sigma)/d (measured: at rho = 1e6, d = 10,
+#: Clarabel and SCS failed after minutes).
+SDP_MAX_SPREAD = 1e8
+#: A row whose objective is farther than this (relative) from the certified reference says so in its status.
+ACCURACY = 1e-7
 
 
 def _row(prob: RobustProblem, method: str, status: str, objective=None, gain_error=None, compile_time=None,
@@ -71,9 +81,11 @@ def reference_gain(prob: RobustProblem) -> np.ndarray:
 
     Returns
     -------
-    ndarray (n, d - n)
+    ndarray (n, d - n) or None
+        None if Frank-Wolfe does not certify it (the rows then have no gain error).
     """
-    return wdr_frank_wolfe(prob.mu, prob.Sigma, prob.n, prob.rho, tol=REFERENCE_TOL, max_iter=100_000).G
+    r = wdr_frank_wolfe(prob.mu, prob.Sigma, prob.n, prob.rho, tol=REFERENCE_TOL, max_iter=100_000, backend="auto")
+    return r.G if r.status in ("optimal", "bayes") else None
 
 
 def run_frank_wolfe(prob: RobustProblem, G_ref: np.ndarray) -> dict:
@@ -91,10 +103,10 @@ def run_frank_wolfe(prob: RobustProblem, G_ref: np.ndarray) -> dict:
         A comparison row.
     """
     t0 = time.perf_counter()
-    r = wdr_frank_wolfe(prob.mu, prob.Sigma, prob.n, prob.rho)
+    r = wdr_frank_wolfe(prob.mu, prob.Sigma, prob.n, prob.rho, backend="auto")
     wall = time.perf_counter() - t0
-    return _row(prob, "frank_wolfe", f"{r.status} ({r.iterations} it)", r.objective,
-                float(np.max(np.abs(r.G - G_ref))), 0.0, wall)
+    return _row(prob, "frank_wolfe", f"{r.status} ({r.iterations} it)" + _accuracy_note(r.objective, prob.objective_lower),
+                r.objective, None if G_ref is None else float(np.max(np.abs(r.G - G_ref))), 0.0, wall)
 
 
 def run_sdp(prob: RobustProblem, solver: str, G_ref: np.ndarray) -> dict:
@@ -127,6 +139,11 @@ def run_sdp(prob: RobustProblem, solver: str, G_ref: np.ndarray) -> dict:
         return _row(prob, method, "skipped",
                     error=f"not run: d = {d} > {cap} (interior-point KKT system too slow / too large; "
                     "see programs/compare_robust.py)")
+    spread = prob.rho**2 / (np.trace(prob.Sigma) / d)
+    if spread > SDP_MAX_SPREAD:
+        return _row(prob, method, "skipped",
+                    error=f"not run: rho^2 = {spread:.2g} x tr(Sigma)/d > {SDP_MAX_SPREAD:g} (the scaled SDP's data "
+                    "span that many orders; the solvers end inaccurate after minutes)")
     from ..errors import SolverFailedError
 
     status_note = ""
@@ -139,8 +156,15 @@ def run_sdp(prob: RobustProblem, solver: str, G_ref: np.ndarray) -> dict:
         # (1e-8) then, and the row says so.
         r = solve_wdr_sdp(prob.mu, prob.Sigma, prob.n, prob.rho, solver=solver, **CLARABEL_FALLBACK)
         status_note = " (at 1e-8: inaccurate at 1e-9)"
-    return _row(prob, method, r.status + status_note, r.objective, float(np.max(np.abs(r.G - G_ref))),
+    return _row(prob, method, r.status + status_note + _accuracy_note(r.objective, prob.objective_lower),
+                r.objective, None if G_ref is None else float(np.max(np.abs(r.G - G_ref))),
                 r.timings.get("compile"), r.timings.get("solve"))
+
+
+def _accuracy_note(objective: float, reference: float) -> str:
+    """'' or ' (off by X relative)' when ``objective`` misses the certified reference by more than :data:`ACCURACY`."""
+    rel = abs(objective - reference) / reference
+    return f" (off by {rel:.1e} relative)" if rel > ACCURACY else ""
 
 
 def compare_robust(problems: list[RobustProblem], solvers, *, progress=None) -> list[dict]:
@@ -163,6 +187,15 @@ def compare_robust(problems: list[RobustProblem], solvers, *, progress=None) -> 
     sdp = [s for s in SDP_SOLVERS if s in {str(x).upper() for x in solvers}]
     rows = []
     for prob in problems:
+        d = prob.Sigma.shape[0]
+        if d > MAX_DIM:
+            for method in ["frank_wolfe"] + [f"cvxpy/{s}" for s in sdp]:
+                rows.append(_row(prob, method, "skipped",
+                                 error=f"not run: d = {d} > {MAX_DIM} (Frank-Wolfe's reference alone takes about a "
+                                 "minute there; time it with benchmarks/bench_wdr.py)"))
+            if progress is not None:
+                progress(prob)
+            continue
         G_ref = reference_gain(prob)
         calls = [("frank_wolfe", run_frank_wolfe, ())] + [(f"cvxpy/{s}", run_sdp, (s,)) for s in sdp]
         for method, fn, args in calls:

@@ -183,7 +183,7 @@ def check_wdr_inputs(mu, Sigma, n, rho):
     """
     muv = check_array(mu, "mu", ndim=1)
     d = muv.shape[0]
-    Sig = check_covariance(Sigma, "Sigma", dim=d)
+    Sig = check_sigma(Sigma, d)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n < d:
         raise ValueError(
             f"n (the dimension of x in w = (x, y)) must be an integer with 1 <= n < d = {d}; got {n!r}"
@@ -193,12 +193,26 @@ def check_wdr_inputs(mu, Sigma, n, rho):
     return muv, symmetric_part(Sig), int(n), rho_f
 
 
-def check_nonnegative(value, name: str, meaning: str) -> float:
-    """``value`` as a float that is finite and >= 0 (a radius, a tolerance); else a ValueError naming ``name``."""
+def check_sigma(Sigma, dim: int | None = None) -> np.ndarray:
+    """``Sigma`` (or a stack) checked finite, real, square and symmetric (relative 1e-9); a ValueError otherwise."""
     try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a non-negative number ({meaning}); got {type(value).__name__}") from None
+        return check_covariance(Sigma, "Sigma", dim=dim)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("pass symmetrize=True to repair",
+                                          "pass (Sigma + Sigma.T) / 2 if that is what is meant")) from None
+
+
+def check_nonnegative(value, name: str, meaning: str) -> float:
+    """``value`` as a float that is finite and >= 0 (a radius, a tolerance); else a ValueError naming ``name``.
+
+    Only real numbers are accepted (int, float, NumPy scalars and 0-d arrays of them): a string such as
+    ``'0.1'``, a bool or a complex number is refused, not converted.
+    """
+    v = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a non-negative number ({meaning}), e.g. 0.1; got {type(value).__name__} "
+                         f"{value!r}")
+    v = float(v)
     if not np.isfinite(v) or v < 0:
         raise ValueError(f"{name} must be a finite non-negative number ({meaning}); got {value!r}")
     return v
@@ -699,7 +713,7 @@ def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
     """
     muv = check_array(mu, "mu", ndim=2)
     B, d = muv.shape
-    Sig = check_covariance(Sigma, "Sigma")
+    Sig = check_sigma(Sigma)
     if Sig.shape != (B, d, d):
         raise ValueError(f"Sigma must have shape ({B}, {d}, {d}) to match mu; got {Sig.shape}")
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n < d:
@@ -713,19 +727,13 @@ def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
 
 
 def check_radii(rho, B: int) -> np.ndarray:
-    """``rho`` as B finite non-negative floats (one number broadcast, or B of them); else a ValueError."""
-    arr = np.asarray(rho, dtype=object) if not isinstance(rho, np.ndarray) else rho
-    flat = np.ravel(arr)
-    if arr.ndim > 1 or flat.dtype.kind in "USb" or not all(
-            isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) for v in flat):
-        raise ValueError(f"rho must be a number or {B} numbers (the W2 radii, >= 0); got {rho!r}")
-    out = np.broadcast_to(np.asarray(flat, dtype=float).reshape(arr.shape), (B,)).copy() if flat.size in (1, B) \
-        else None
-    if out is None:
-        raise ValueError(f"rho must be a number or {B} numbers (one per problem); got {flat.size}")
-    if not np.all(np.isfinite(out)) or np.any(out < 0):
-        raise ValueError(f"rho must be finite non-negative numbers (the W2 radii); got {rho!r}")
-    return out
+    """``rho`` as B finite non-negative floats (one number for all, or one per problem); else a ValueError."""
+    if np.ndim(rho) == 0:
+        return np.full(B, check_nonnegative(rho, "rho", "the W2 radius"))
+    arr = np.asarray(rho, dtype=object)
+    if arr.shape != (B,):
+        raise ValueError(f"rho must be one number or {B} numbers (one radius per problem); got shape {arr.shape}")
+    return np.array([check_nonnegative(v, f"rho[{i}]", "a W2 radius") for i, v in enumerate(arr)])
 
 
 def _batch_oracle(Sig, n, G, rho, tr_xx, active):

@@ -110,12 +110,16 @@ def load_robust_problem(path) -> RobustProblem:
     Raises
     ------
     ProblemFileError
-        On unreadable JSON, a wrong schema, missing or unknown keys, or invalid data (the message names
-        the file and the field).
+        On unreadable JSON, a key given twice, a wrong schema, missing or unknown keys, or invalid data
+        (a name that is not a one-line string, tags that are not a list of strings, a radius or bound
+        that is not a number: ``"0.1"`` and ``true`` are refused, not converted); the message names the
+        file and the field.
     """
     p = Path(path)
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(p.read_text(), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise ProblemFileError(f"{p}: field {exc.args[0]!r} appears twice") from None
     except (OSError, json.JSONDecodeError) as exc:
         raise ProblemFileError(f"{p}: cannot read JSON ({exc})") from None
     if not isinstance(data, dict):
@@ -127,18 +131,46 @@ def load_robust_problem(path) -> RobustProblem:
         raise ProblemFileError(f"{p}: unknown field(s) {', '.join(sorted(unknown))}")
     if data["schema"] != SCHEMA:
         raise ProblemFileError(f"{p}: field 'schema' must be {SCHEMA!r}; got {data['schema']!r}")
+    name = data["name"]
+    if not isinstance(name, str) or not name.strip() or not name.isprintable() or name != name.strip():
+        raise ProblemFileError(f"{p}: field 'name' must be a non-empty one-line string without surrounding "
+                               f"spaces, e.g. 'd10_small_rho'; got {name!r}")
+    if not isinstance(data["description"], str):
+        raise ProblemFileError(f"{p}: field 'description' must be a string; got {data['description']!r}")
+    tags = data.get("tags", [])
+    if not isinstance(tags, list) or not all(isinstance(t, str) and t for t in tags):
+        raise ProblemFileError(f"{p}: field 'tags' must be a list of non-empty strings, e.g. [\"large_rho\"]; "
+                               f"got {tags!r}")
     try:
         mu, Sigma, n, rho = check_wdr_inputs(data["mu"], data["Sigma"], data["n"], data["rho"])
     except ValueError as exc:
         raise ProblemFileError(f"{p}: {exc}") from None
     ref = data["reference"]
     if not isinstance(ref, dict) or set(ref) != _REF_KEYS:
-        raise ProblemFileError(f"{p}: field 'reference' must have exactly {', '.join(sorted(_REF_KEYS))}")
+        raise ProblemFileError(f"{p}: field 'reference' must be an object with exactly "
+                               f"{', '.join(sorted(_REF_KEYS))}; got {ref!r}")
     lo, hi = ref["objective_lower"], ref["objective_upper"]
-    if not all(isinstance(v, (int, float)) and np.isfinite(v) for v in (lo, hi)) or not 0 < lo <= hi:
-        raise ProblemFileError(f"{p}: field 'reference': need 0 < objective_lower <= objective_upper; got {lo!r}, {hi!r}")
-    return RobustProblem(str(data["name"]), str(data["description"]), mu, Sigma, n, rho, float(lo), float(hi),
-                         str(ref["method"]), tuple(data.get("tags", ())), str(p))
+    real = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)  # noqa: E731
+    if not (real(lo) and real(hi)) or not 0 < lo <= hi:
+        raise ProblemFileError(f"{p}: field 'reference': need numbers 0 < objective_lower <= objective_upper; "
+                               f"got {lo!r}, {hi!r}")
+    if not isinstance(ref["method"], str) or not ref["method"]:
+        raise ProblemFileError(f"{p}: field 'reference.method' must be a non-empty string; got {ref['method']!r}")
+    return RobustProblem(name, data["description"], mu, Sigma, n, rho, float(lo), float(hi), ref["method"],
+                         tuple(tags), str(p))
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs):
+    seen = {}
+    for k, v in pairs:
+        if k in seen:
+            raise _DuplicateKey(k)
+        seen[k] = v
+    return seen
 
 
 def load_robust_suite(directory=None) -> list[RobustProblem]:
@@ -157,9 +189,17 @@ def load_robust_suite(directory=None) -> list[RobustProblem]:
     Raises
     ------
     ProblemFileError
-        If the folder is missing, or a file is malformed (see :func:`load_robust_problem`).
+        If the folder is missing, a file is malformed (see :func:`load_robust_problem`), or two files
+        share a name.
     """
     d = Path(directory) if directory is not None else installed_robust_suite()
     if not d.is_dir():
         raise ProblemFileError(f"{d}: not a directory")
-    return sorted((load_robust_problem(f) for f in sorted(d.glob("*.json"))), key=lambda q: q.name)
+    probs = [load_robust_problem(f) for f in sorted(d.glob("*.json"))]
+    seen: dict = {}
+    for q in probs:
+        if q.name in seen:
+            raise ProblemFileError(f"{q.path}: name {q.name!r} is also the name of {seen[q.name]}; names must be "
+                                   "unique (they select problems on the command line)")
+        seen[q.name] = q.path
+    return sorted(probs, key=lambda q: q.name)

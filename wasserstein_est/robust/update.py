@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from .._validation import check_array
+from .._validation import check_array, check_covariance
 from ..distributions import Gaussian
 from ..errors import SolverFailedError, WDRFallbackWarning
 from ..kalman import _check_pair, kalman_step
@@ -288,9 +288,17 @@ def kl_inflation(P, c: float) -> tuple[np.ndarray, float]:
     Raises
     ------
     ValueError
-        If ``c`` is so large that the root lies within 1e-16 of :math:`1/\lambda_{\max}(P)`.
+        If ``P`` is not a finite, real, symmetric positive definite matrix, ``c`` is not a finite
+        non-negative number, or ``c`` is so large that the root lies within 1e-16 of
+        :math:`1/\lambda_{\max}(P)`.
     """
+    c = check_nonnegative(c, "c", "the relative-entropy tolerance")
+    P = check_covariance(P, "P")
+    if P.ndim != 2:
+        raise ValueError(f"P must be one covariance (n, n); got shape {P.shape} (use kl_inflation_batch for a stack)")
     p, U = np.linalg.eigh(P)
+    if not p[0] > 0:
+        raise ValueError(f"P must be positive definite; smallest eigenvalue {p[0]:.3g}")
     if c == 0.0:
         return P.copy(), 0.0
     pmax = p[-1]
