@@ -45,7 +45,7 @@ from .dynamics import LinearDynamics, NonlinearDynamics
 from .gsf import gsf_step
 from .kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
                      kalman_step)
-from .linalg import cholesky_or_raise, symmetric_part
+from .linalg import cholesky_or_raise
 from .measurement import LinearMeasurement
 from .nonlinear import NonlinearMeasurement
 from .prediction import predict
@@ -377,12 +377,14 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
     T = len(rows)
     priors, posts, lls, statuses, results = [None] * T, [None] * T, [0.0] * T, [None] * T, [None] * T
     x, P = belief.mean, belief.cov
+    P = 0.5 * (P + P.T)
     for k in range(T):
         if not update_first or k > 0:
-            x, P = F @ x, symmetric_part(F @ P @ F.T + Q)
-            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            x, P = F @ x, F @ P @ F.T + Q
+            P = 0.5 * (P + P.T)
+            if not (np.isfinite(x).all() and np.isfinite(P).all()):
                 raise ValueError(f"step {k}: the prediction is not finite (the dynamics diverge)")
-        prior = Gaussian._trusted(x, P)
+        prior = Gaussian._wrap(x, P)
         priors[k] = prior
         if rows[k] is None:
             posts[k] = prior
@@ -394,8 +396,8 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
         PCt = P @ C.T
         mu = np.concatenate([x, C @ x])
         Sigma = np.empty((n + m, n + m))
-        Sigma[:n, :n], Sigma[:n, n:], Sigma[n:, :n], Sigma[n:, n:] = P, PCt, PCt.T, C @ PCt + R
-        Sigma = symmetric_part(Sigma)
+        Syy = C @ PCt + R
+        Sigma[:n, :n], Sigma[:n, n:], Sigma[n:, :n], Sigma[n:, n:] = P, PCt, PCt.T, 0.5 * (Syy + Syy.T)
         _check_wdr_pd(Sigma, k)
         out = wdr_step(x, mu, Sigma, y, rho_f, method, opts, G if method == "frank-wolfe" else None, unconverged)
         G = out.gain

@@ -651,7 +651,7 @@ def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, 
     else:
         S, G, obj, gap, k, status, (objs, gaps, steps) = _fw_iterate(Sig / s, n, rho / math.sqrt(s), tol,
                                                                     max_iter, step, G_warm, record)
-    history = {"objective": s * np.array(objs), "gap": s * np.array(gaps), "step": np.array(steps)}
+    history = {"objective": s * np.array(objs), "gap": s * np.array(gaps), "step": np.array(steps)} if record else {}
     return WDRResult(s * S, G, muv[:n] - G @ muv[n:], muv, s * obj, s * max(gap, 0.0), k, status, method, history,
                      {"total": time.perf_counter() - t0})
 

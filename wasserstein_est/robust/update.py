@@ -34,6 +34,7 @@ KL-robust (Levy and Nikoukhah 2013; Zorzi 2017's ``rkalman.m`` with :math:`\tau 
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -262,6 +263,10 @@ def wdr_step(x, mu, Sigma, y, rho: float, method: str, opts: dict, G_warm, uncon
 
 
 def _nominal_loglik(innovation: np.ndarray, S_yy: np.ndarray) -> float:
+    if S_yy.shape[0] == 1:  # scalar sensor: no factorization
+        v = float(S_yy[0, 0])
+        e = float(innovation[0])
+        return -0.5 * (e * e / v + math.log(v) + math.log(2 * math.pi))
     L = np.linalg.cholesky(S_yy)
     z = np.linalg.solve(L, innovation)
     m = innovation.shape[0]
