@@ -363,7 +363,7 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
     for the first).  A warm start changes only the path: each step meets the same certified tolerance, and
     an unconverged step falls back or raises as in ``wdr_update`` (its status says so).
     """
-    from .robust.update import check_nonnegative, check_wdr_options, nominal_joint, wdr_step
+    from .robust.update import check_nonnegative, check_wdr_options, wdr_step
 
     n, m = belief.dim, meas.dim_meas
     rho_f = check_nonnegative(rho, "rho", "the W2 radius")

@@ -34,14 +34,14 @@ over all steps and trials).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from ...distributions import Gaussian
 from ...measurement import LinearMeasurement
 from ...robust.frank_wolfe import DEFAULT_MAX_ITER
-from ...robust.update import kl_inflation, wdr_update
+from ...robust.update import wdr_update
 
 A_NOMINAL = np.array([[0.9802, 0.0196], [0.0, 0.9802]])
 C_NOMINAL = np.array([[1.0, -1.0]])
