@@ -357,7 +357,7 @@ def test_batch_frank_wolfe_equals_single_problem_solver():
         assert out["objective"][i] == pytest.approx(ref.objective, rel=1e-13)
         np.testing.assert_allclose(out["G"][i], ref.G, atol=1e-9)
     assert out["converged"].all()
-    with pytest.raises(ValueError, match=r"rho must be finite non-negative numbers"):
+    with pytest.raises(ValueError, match=r"rho\[1\] must be a finite non-negative number"):
         wdr_frank_wolfe_batch(np.zeros((2, 3)), np.stack([np.eye(3)] * 2), 1, [0.1, -1.0])
     with pytest.raises(ValueError, match=r"Sigma must have shape \(2, 3, 3\)"):
         wdr_frank_wolfe_batch(np.zeros((2, 3)), np.eye(3), 1, 0.1)

@@ -69,8 +69,25 @@ Departures from the authors' ``Frank_Wolfe.m``
   1966, Garber and Hazan 2015) -- we have not proved the Gelbrich ball's strong
   convexity constant here.  The authors' step :math:`2/(k+2)`
   (``step="authors"``) converges as :math:`O(1/k)`.
-- The oracle's :math:`\gamma` is computed exactly from the rank-``n``
-  eigendecomposition instead of a power method plus bisection.
+- The oracle's :math:`\gamma` is computed exactly instead of by a power method plus bisection, from
+  the thin SVD of the gain (:func:`_oracle`: :math:`D` has at most ``min(n, m) + 1`` distinct nonzero
+  eigenvalues, so the secular equation has that many terms and :math:`K - I` is a rank-``2 min(n, m)``
+  update of a multiple of the x-block identity; for a scalar y all of it is closed form), solved for
+  :math:`t = \gamma - \lambda_1` so that a large radius (:math:`t \sim 1/\rho`) loses no digits.
+- Every solve runs at unit scale (:func:`unit_scale`, an exact power of 4 of :math:`\mathrm{tr}\,\Sigma/d`):
+  the gain does not depend on the units, bit for bit under powers of 4 and to round-off otherwise.
+- ``warm_start``: a gain (the previous filter step's) whose oracle answer :math:`L(G_0)`, a feasible
+  point, starts the iteration when it beats :math:`\Sigma`.  The stopping rule is unchanged.
+- The stall rule (:class:`_Stall`): Frank-Wolfe's linear rate degrades as the radius grows past the
+  covariance's scale (measured on d = 3 ... 10: 6-19 steps at rho = 0.1-1, 50-430 at 10, 800-2500 at 100,
+  and more than 10^4 from 1e3 on); a problem whose measured rate cannot reach the tolerance within
+  ``max_iter`` is stopped early with status ``"max_iter"`` (and a valid certificate) instead of running to
+  the limit.  Callers must not use such an answer: :func:`~wasserstein_est.robust.update.wdr_update`
+  falls back to the SDP or raises.
+- Backends: the NumPy iteration, and the same iteration compiled by Numba
+  (:mod:`wasserstein_est.robust._fw_numba`, when installed; the filter loops use it), which a small
+  problem needs: NumPy's ~1 us per call times ~40 calls an iteration is most of an update's cost at
+  d = 10 (the profile is in ``benchmarks/bench_wdr_filter.py``'s notes).
 """
 
 from __future__ import annotations
