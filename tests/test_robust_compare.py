@@ -74,5 +74,8 @@ def test_clarabel_inaccurate_at_tight_tolerances_is_rerun_at_its_defaults_and_sa
     # d10_small_rho: Clarabel ends "optimal_inaccurate" at CLARABEL_TIGHT (wdr_sdp's note)
     prob = SUITE["d10_small_rho"]
     rows = cr.compare_robust([prob], ["CLARABEL"])
-    assert rows[1]["status"] == "optimal (at 1e-8: inaccurate at 1e-9)"
+    assert rows[1]["status"].startswith("optimal (at 1e-8: inaccurate at 1e-9)")
     assert abs(rows[1]["gap"]) <= 3e-7 * prob.objective_lower
+    # and a row off by more than ACCURACY says so (measured 1.1e-7 here)
+    rel = abs(rows[1]["gap"]) / prob.objective_lower
+    assert ("off by" in rows[1]["status"]) == (rel > cr.ACCURACY)

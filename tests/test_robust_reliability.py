@@ -260,3 +260,32 @@ def test_compare_cvxopt_rows_are_accurate_or_say_so():
     assert row["method"] == "cvxpy/CVXOPT"
     rel = abs(row["objective"] - prob.objective_lower) / prob.objective_lower
     assert rel <= ACCURACY or "off by" in row["status"]
+
+
+def test_campaign_blocks_cover_the_trials_in_order_with_one_block_per_worker_at_least():
+    from wasserstein_est.experiments.campaign import _blocks
+
+    assert _blocks(list(range(6)), 50, 2) == [[0, 1, 2], [3, 4, 5]]
+    assert _blocks(list(range(7)), 3, 2) == [[0, 1, 2], [3, 4, 5], [6]]
+    assert _blocks([4, 9], 50, 4) == [[4], [9]]
+
+
+def test_shared_covariance_recursions_are_exact_per_radius_and_per_block():
+    """The experiment solves each radius's data-free recursion once per block: a record must not depend on
+    which trials or other radii share its block, beyond round-off (NumPy's stacked kernels round
+    differently for different stack sizes, the Kalman filter's too; the stored 7 digits hide it)."""
+    from wasserstein_est.experiments.robust.experiment import RobustConfig, trials_block
+
+    cfg = RobustConfig(T=25, rhos=(0.1, 0.2), cs=(1e-4, 2e-4), settings=("large_tv",))
+    block = trials_block(cfg, [0, 3, 5])
+    alone = trials_block(cfg, [3])
+    for filt in ("kf", "wkf", "kl"):
+        a, b = block[1]["errors"]["large_tv"][filt], alone[0]["errors"]["large_tv"][filt]
+        for key in (a if isinstance(a, dict) else [None]):
+            np.testing.assert_allclose(a if key is None else a[key], b if key is None else b[key], rtol=1e-12)
+    assert block[0]["errors"]["large_tv"]["wkf"]["0.2"] != block[1]["errors"]["large_tv"]["wkf"]["0.2"]
+    one = trials_block(RobustConfig(T=25, rhos=(0.2,), cs=(2e-4,), settings=("large_tv",)), [3])
+    np.testing.assert_allclose(one[0]["errors"]["large_tv"]["wkf"]["0.2"], alone[0]["errors"]["large_tv"]["wkf"]["0.2"],
+                               rtol=1e-12)
+    np.testing.assert_allclose(one[0]["errors"]["large_tv"]["kl"]["0.0002"], alone[0]["errors"]["large_tv"]["kl"]["0.0002"],
+                               rtol=1e-12)
