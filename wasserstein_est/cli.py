@@ -364,8 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce Shafieezadeh-Abadeh et al.'s Kalman-filter experiment (small/large, fixed/time-varying "
         "perturbation of Sayed's system) on the campaign engine. Writes config.json, trials.jsonl, summary.json, "
         "curves.csv, README.md and fig_<setting>.png to --out. The default (6 trials, T = 1000, rho 0.15, the "
-        "paper's 11-point c grid) costs about 18 CPU-seconds in all (measured: 60 s wall with 2 workers on a "
-        "2-core machine at load average 14); the paper's protocol, --trials 500 --rhos 0.1,0.11,...,0.2, about "
+        "paper's 11-point c grid) takes about 8 s with 2 workers (measured: 7.7 s wall, 10 CPU-s, at load "
+        "average 3.7 on a 2-core machine; 60 s at load 14); the paper's protocol, --trials 500 --rhos 0.1,0.11,...,0.2, about "
         "4 CPU-minutes (measured: 227 CPU-s, 25 min wall with 2 workers at load average 16) and a 0.68 GB "
         "trials.jsonl.",
     )
