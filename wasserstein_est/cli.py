@@ -366,8 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
         "curves.csv, README.md and fig_<setting>.png to --out. The default (6 trials, T = 1000, rho 0.15, the "
         "paper's 11-point c grid) takes about 8 s with 2 workers (measured: 7.7 s wall, 10 CPU-s, at load "
         "average 3.7 on a 2-core machine; 60 s at load 14); the paper's protocol, --trials 500 --rhos 0.1,0.11,...,0.2, about "
-        "4 CPU-minutes (measured: 227 CPU-s, 25 min wall with 2 workers at load average 16) and a 0.68 GB "
-        "trials.jsonl.",
+        "2 minutes (measured: 117 s wall, 150 CPU-s, with 2 workers at load average 4.5; 25 min at load 16) "
+        "and a 0.68 GB trials.jsonl.",
     )
     rob.add_argument("--out", default="results/robust", help="results folder (default: results/robust)")
     rob.add_argument("--trials", type=int, default=6, help="independent Monte Carlo trials (default 6; the paper: 500)")
