@@ -507,10 +507,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce Shafieezadeh-Abadeh et al.'s Kalman-filter experiment (small/large, fixed/time-varying "
         "perturbation of Sayed's system) on the campaign engine. Writes config.json, trials.jsonl, summary.json, "
         "curves.csv, README.md and fig_<setting>.png to --out. The default (6 trials, T = 1000, rho 0.15, the "
-        "paper's 11-point c grid) took 235 s with 2 workers on a 2-core machine (about 80 s per trial and "
-        "worker, 20 s per setting; longer on a loaded machine): progress is shown per setting and trial, with "
-        "the time left. The paper's count is --trials 500 (with --rhos 0.1 0.11 ... 0.2 its rho grid). "
-        "Rerunning a command continues its campaign in --out.",
+        "paper's 11-point c grid) takes about 8 s with 2 workers (measured: 7.7 s wall, 10 CPU-s, at load "
+        "average 3.7 on a 2-core machine; 60 s at load 14); the paper's protocol, --trials 500 --rhos 0.1,0.11,...,0.2, about "
+        "2 minutes (measured: 117 s wall, 150 CPU-s, with 2 workers at load average 4.5; 25 min at load 16) "
+        "and a 0.68 GB trials.jsonl. Progress is shown per block of trials; rerunning a command continues its "
+        "campaign in --out.",
     )
     rob.add_argument("--out", default="results/robust", help="results folder (default: results/robust)")
     rob.add_argument("--trials", type=int, default=6, help="independent Monte Carlo trials (default 6; the paper: 500)")

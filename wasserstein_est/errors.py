@@ -32,8 +32,13 @@ class AngleWarning(UserWarning):
     """A sensor without ``angles`` saw an innovation that looks like an angle wrapping past +-pi."""
 
 
+class WDRFallbackWarning(UserWarning):
+    """Frank-Wolfe ended above its tolerance; the Wasserstein update solved the SDP instead (status recorded)."""
+
+
 class ProblemFileError(ValueError):
     """A problem file is malformed; the message names the file and the field."""
 
 
-__all__ = ["AngleWarning", "NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError", "W2MapFallbackWarning"]
+__all__ = ["AngleWarning", "NGSFFallbackWarning", "ProblemFileError", "RepairWarning", "SolverFailedError",
+           "W2MapFallbackWarning", "WDRFallbackWarning"]

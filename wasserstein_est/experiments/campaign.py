@@ -549,7 +549,7 @@ _WORK_SINK: Callable | None = None
 _CURRENT_TRIAL: int | None = None
 
 
-def report_work(units: float = 1.0) -> None:
+def report_work(units: float = 1.0, trial: int | None = None) -> None:
     """Called from inside a trial function: ``units`` more of the current trial's work are done.
 
     The engine forwards it to the ``work(trial, units)`` callback of
@@ -561,9 +561,13 @@ def report_work(units: float = 1.0) -> None:
     ----------
     units : float
         Amount of work done since the last report, in the caller's units (e.g. one setting).
+    trial : int, optional
+        The trial the units belong to (default: the running trial); a block of
+        trials run in lockstep reports for each of its trials.
     """
-    if _WORK_SINK is not None and _CURRENT_TRIAL is not None:
-        _WORK_SINK(_CURRENT_TRIAL, float(units))
+    who = _CURRENT_TRIAL if trial is None else trial
+    if _WORK_SINK is not None and who is not None:
+        _WORK_SINK(who, float(units))
 
 
 def _drain(queue, work: Callable) -> None:
@@ -603,6 +607,21 @@ def _run_guarded(trial_fn, config, trial: int) -> dict:
     finally:
         _CURRENT_TRIAL = None
     return rec
+
+
+def _run_guarded_block(block_fn, config, trials: list) -> list:
+    with InterruptGuard():
+        recs = block_fn(config, trials)
+    if not isinstance(recs, list) or len(recs) != len(trials):
+        raise CampaignError(f"the block function must return one record per trial ({len(trials)}); got "
+                            f"{len(recs) if isinstance(recs, list) else type(recs).__name__}")
+    return recs
+
+
+def _blocks(todo: list, size: int, workers: int) -> list[list]:
+    """``todo`` in consecutive blocks of at most ``size``, at least one block per worker where there are enough."""
+    size = max(1, min(size, -(-len(todo) // max(workers, 1))))
+    return [todo[i:i + size] for i in range(0, len(todo), size)]
 
 
 def _stamp(rec, trial: int, fp: str) -> dict:
@@ -716,6 +735,8 @@ def run_campaign(
     progress: Callable | None = None,
     notify: Callable | None = None,
     work: Callable | None = None,
+    block_fn: Callable | None = None,
+    block_size: int = 1,
 ) -> list[dict]:
     """Run trials ``0 .. n_trials - 1`` of ``trial_fn`` and return their records, sorted by trial.
 
@@ -754,6 +775,13 @@ def run_campaign(
     work : callable, optional
         ``work(trial, units)``, in this process, for each :func:`report_work` call of a
         running trial (serial and local workers; not on Dask): progress inside long trials.
+    block_fn : callable, optional
+        ``block_fn(config, trials) -> list of records``, equal to ``[trial_fn(config, t) for t in trials]``
+        but faster (trials in lockstep).  With it each task is a block of at most ``block_size``
+        consecutive trials (at least one block per worker); each record is still written and validated
+        on its own.  A Ctrl-C loses the blocks in flight, not the finished ones.
+    block_size : int
+        Trials per block (with ``block_fn``).
 
     Returns
     -------
@@ -806,12 +834,23 @@ def run_campaign(
                     progress(len(done), n_trials)
 
             try:
-                if client is not None:
-                    _run_dask(client, trial_fn, config, todo, finish)
-                elif workers == 1:
-                    _run_serial(trial_fn, config, todo, finish, work)
+                if block_fn is not None:
+                    n_workers = 1 if client is None and workers == 1 else (workers if client is None else 2)
+                    blocks = _blocks(todo, block_size, n_workers)
+
+                    def finish_block(recs, trials):
+                        for rec, t in zip(recs, trials):
+                            finish(rec, t)
+
+                    run, fn, units, fin = _run_guarded_block, block_fn, blocks, finish_block
                 else:
-                    _run_processes(trial_fn, config, todo, workers, finish, work)
+                    run, fn, units, fin = _run_guarded, trial_fn, todo, finish
+                if client is not None:
+                    _run_dask(client, fn, config, units, fin, run)
+                elif workers == 1:
+                    _run_serial(fn, config, units, fin, run, work)
+                else:
+                    _run_processes(fn, config, units, workers, fin, run, work)
             except KeyboardInterrupt:
                 raise CampaignInterrupted(len(done), trials_path) from None
             return [done[t] for t in sorted(done)]
@@ -822,7 +861,7 @@ def run_campaign(
             client.close()
 
 
-def _run_serial(trial_fn, config, todo, finish, work=None) -> None:
+def _run_serial(trial_fn, config, todo, finish, run=_run_guarded, work=None) -> None:
     global _WORK_SINK
     from threadpoolctl import threadpool_limits
 
@@ -830,12 +869,12 @@ def _run_serial(trial_fn, config, todo, finish, work=None) -> None:
     try:
         with threadpool_limits(1):  # the same single-threaded BLAS as the worker processes
             for t in todo:
-                finish(_run_guarded(trial_fn, config, t), t)
+                finish(run(trial_fn, config, t), t)
     finally:
         _WORK_SINK = None
 
 
-def _run_processes(trial_fn, config, todo, workers, finish, work=None) -> None:
+def _run_processes(trial_fn, config, todo, workers, finish, run=_run_guarded, work=None) -> None:
     import multiprocessing
 
     ctx = multiprocessing.get_context()
@@ -848,10 +887,10 @@ def _run_processes(trial_fn, config, todo, workers, finish, work=None) -> None:
                                initargs=(os.getpid(), queue), mp_context=ctx)
     ok = False
     try:
-        futures = {pool.submit(_run_guarded, trial_fn, config, t): t for t in todo}
+        futures = {pool.submit(run, trial_fn, config, t): i for i, t in enumerate(todo)}
         try:
             for fut in as_completed(futures):
-                finish(fut.result(), futures[fut])
+                finish(fut.result(), todo[futures[fut]])
         except BrokenProcessPool:
             raise CampaignError("a worker process died (killed, or out of memory); the finished trials are "
                                 "kept: continue with --resume") from None
@@ -870,10 +909,10 @@ def _run_processes(trial_fn, config, todo, workers, finish, work=None) -> None:
             drain.join(5)
 
 
-def _run_dask(client, trial_fn, config, todo, finish) -> None:
+def _run_dask(client, trial_fn, config, todo, finish, run=_run_guarded) -> None:
     from dask.distributed import as_completed as dask_as_completed
 
-    futures = [client.submit(_run_guarded, trial_fn, config, t, pure=False) for t in todo]
+    futures = [client.submit(run, trial_fn, config, t, pure=False) for t in todo]
     trial_of = {fut.key: t for fut, t in zip(futures, todo)}
     ok = False
     try:

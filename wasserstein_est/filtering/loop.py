@@ -41,7 +41,7 @@ from typing import Callable
 
 import numpy as np
 
-from .._validation import as_real_array, check_rng, freeze
+from .._validation import as_real_array, check_array, check_rng, freeze
 from ..types.ensemble import Ensemble
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import AngleWarning
@@ -51,6 +51,7 @@ from ..updates.kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part
                      diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
+from ..linalg import cholesky_or_raise
 from .prediction import predict
 from ..updates.robust.update import kl_robust_update, wdr_update
 from ..updates.ensemble.enkf import enkf_update
@@ -490,6 +491,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         return _filter_run([*head.lists[0], *run.priors], [*head.lists[1], *run.posteriors],
                            [*head.lists[2], *run.log_likelihoods.tolist()], [*head.lists[3], *run.statuses],
                            [*head.lists[4], *run.results], rows)
+    if (head is None and upd is wdr_update and type(belief) is Gaussian and type(dynamics) is LinearDynamics
+            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
+            and belief.dim == dynamics.dim_state == meas.dim_state and not opts):
+        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, **update_kwargs)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
@@ -544,6 +549,81 @@ def _check_kalman_options(covariance_form: str = "joseph", linearization: str = 
     if covariance_form not in ("joseph", "standard"):
         raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
     check_linearization(None, linearization)
+
+
+def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+                    update_first: bool, *, rho, method: str = "frank-wolfe", warm_start=None,
+                    unconverged: str = "sdp", **options) -> FilterRun:
+    """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Wasserstein update.
+
+    The same recursion as the general loop with :func:`~wasserstein_est.updates.robust.update.wdr_update`, on arrays
+    validated once (the options, ``rho``, the model); the nominal joint of each step is built here and not
+    re-validated, and each Frank-Wolfe solve is warm-started from the previous step's gain (``warm_start``
+    for the first).  A warm start changes only the path: each step meets the same certified tolerance, and
+    an unconverged step falls back or raises as in ``wdr_update`` (its status says so).
+    """
+    from ..updates.robust.update import check_nonnegative, check_wdr_options, wdr_step
+
+    n, m = belief.dim, meas.dim_meas
+    rho_f = check_nonnegative(rho, "rho", "the W2 radius")
+    opts = check_wdr_options(method, {**{k: None for k in ("tol", "max_iter", "step", "solver")}, **options,
+                                      "warm_start": warm_start}, unconverged)
+    unknown = set(options) - {"tol", "max_iter", "step", "solver"}
+    if unknown:
+        raise ValueError(f"unknown option(s) of the Wasserstein update: {', '.join(sorted(unknown))}")
+    G = None if warm_start is None else check_array(warm_start, "warm_start", shape=(n, m))
+    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
+    T = len(rows)
+    priors, posts, lls, statuses, results = [None] * T, [None] * T, [0.0] * T, [None] * T, [None] * T
+    x, P = belief.mean, belief.cov
+    P = 0.5 * (P + P.T)
+    for k in range(T):
+        if not update_first or k > 0:
+            x, P = F @ x, F @ P @ F.T + Q
+            P = 0.5 * (P + P.T)
+            if not (np.isfinite(x).all() and np.isfinite(P).all()):
+                raise ValueError(f"step {k}: the prediction is not finite (the dynamics diverge)")
+        prior = Gaussian._wrap(x, P)
+        priors[k] = prior
+        if rows[k] is None:
+            posts[k] = prior
+            continue
+        try:
+            y = meas.check_y(rows[k])
+        except ValueError as exc:
+            raise ValueError(f"ys[{k}]: {exc}") from None
+        PCt = P @ C.T
+        mu = np.concatenate([x, C @ x])
+        Sigma = np.empty((n + m, n + m))
+        Syy = C @ PCt + R
+        Sigma[:n, :n], Sigma[:n, n:], Sigma[n:, :n], Sigma[n:, n:] = P, PCt, PCt.T, 0.5 * (Syy + Syy.T)
+        _check_wdr_pd(Sigma, k)
+        out = wdr_step(x, mu, Sigma, y, rho_f, method, opts, G if method == "frank-wolfe" else None, unconverged)
+        G = out.gain
+        posts[k], lls[k], statuses[k], results[k] = out.posterior, out.log_likelihood, out.status, out
+        x, P = out.posterior.mean, out.posterior.cov
+    means = freeze(np.stack([p.mean for p in posts]))
+    covs = freeze(np.stack([p.cov for p in posts]))
+    measured = freeze(np.array([r is not None for r in rows]))
+    ll_arr = freeze(np.array(lls, dtype=float))
+    return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, float(np.sum(ll_arr)),
+                     tuple(statuses), tuple(results))
+
+
+def _check_wdr_pd(Sigma: np.ndarray, k: int) -> None:
+    """A ValueError naming step ``k`` unless the nominal joint covariance is finite and positive definite."""
+    if np.all(np.isfinite(Sigma)):
+        try:
+            np.linalg.cholesky(Sigma)
+            return
+        except np.linalg.LinAlgError:
+            pass
+    else:
+        raise ValueError(f"step {k}: the nominal joint covariance is not finite (the filter diverged)")
+    try:
+        cholesky_or_raise(Sigma, "the nominal joint covariance [P, PC^T; CP, CPC^T + R]", indexed=False)
+    except ValueError as exc:
+        raise ValueError(f"step {k}: {exc}") from None
 
 
 #: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of
