@@ -266,6 +266,59 @@ def _cmd_robust(args) -> int:
     return 0
 
 
+def _parse_sizes(text: str) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--ensemble-size must be comma-separated whole numbers like 10,20; "
+                                         f"got {text!r}") from None
+    if any(v < 2 for v in vals):
+        raise argparse.ArgumentTypeError(f"--ensemble-size must be whole numbers >= 2; got {text!r}")
+    return vals
+
+
+def _cmd_lorenz(args) -> int:
+    import hashlib
+    import time
+
+    from .experiments.lorenz.campaign import run_campaign
+    from .experiments.lorenz.experiment import LorenzConfig
+    from .experiments.lorenz.report import FIGURE, format_summary, write_outputs
+    from .experiments.lorenz.settings import METHOD_UPDATES, get_setting
+    from .experiments.lorenz.truth import load_truth
+
+    def fail(message) -> int:
+        print(f"wasserstein-est lorenz: {' '.join(str(message).split())}", file=sys.stderr)
+        return 2
+
+    try:
+        methods = _split_list("--methods", args.methods, tuple(METHOD_UPDATES))
+        sha = None
+        if args.truth is not None:
+            load_truth(args.truth, get_setting(args.setting))  # a clear error before anything is written
+            with open(args.truth, "rb") as fh:
+                sha = hashlib.sha256(fh.read()).hexdigest()
+        config = LorenzConfig(setting=args.setting, methods=tuple(methods), ensemble_sizes=args.ensemble_size,
+                              seed=args.seed, truth=args.truth, truth_sha256=sha, Ko=args.ko, burn_in=args.burn_in)
+    except ValueError as exc:
+        return fail(exc)
+    t0 = time.perf_counter()
+    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers)
+    if records is None:
+        return rc
+    elapsed = time.perf_counter() - t0
+    try:
+        summary = write_outputs(records, config, args.out)
+    except OSError as exc:
+        return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
+                    f"(the trials are kept in {args.out}/trials.jsonl)")
+    except ValueError as exc:
+        return fail(exc)
+    print(format_summary(summary))
+    print(f"campaign time {elapsed:.1f} s; results in {args.out}: config.json, trials.jsonl, summary.json, {FIGURE}")
+    return 0
+
+
 def _add_campaign_options(parser: argparse.ArgumentParser, *, seed: int) -> None:
     """The options every campaign command shares (engine: :mod:`wasserstein_est.experiments.campaign`)."""
     parser.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://host:port")
@@ -383,6 +436,36 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     _add_campaign_options(rob, seed=rc.seed)
     rob.set_defaults(func=_cmd_robust)
+
+    lor = sub.add_parser(
+        "lorenz",
+        help="ensemble filters (EnKF, PF, ETPF, hybrid) on DAPPER's Lorenz-63/96 benchmarks",
+        description="Run the ensemble filters on DAPPER's sakov2012 (Lorenz-63) or sakov2008 (Lorenz-96) setting on "
+        "the campaign engine: one trial is one truth running every method at every ensemble size, scored by "
+        "DAPPER's rmse.a and rmv.a and the energy score. Writes config.json, trials.jsonl, summary.json and "
+        "rmse.png to --out. Default options per method and N: the table in "
+        "wasserstein_est.experiments.lorenz.settings (tuned on held-out truths).",
+    )
+    lor.add_argument("--setting", choices=("sakov2012", "sakov2008"), default="sakov2012",
+                     help="sakov2012: Lorenz-63, dt 0.01, obs every 25 steps, R = 2I (default); sakov2008: "
+                     "Lorenz-96, 40 sites, F = 8, dt 0.05, R = I")
+    lor.add_argument("--methods", default=None, help="comma-separated subset of enkf,pf,etpf,hybrid_etpf (default: "
+                     "all; on sakov2008 enkf is the LETKF and etpf, hybrid_etpf are localized)")
+    lor.add_argument("--ensemble-size", type=_parse_sizes, default=(20,), metavar="N[,N...]",
+                     help="ensemble sizes, each method runs at each (default 20)")
+    lor.add_argument("--truth", default=None, metavar="FILE",
+                     help=".npz with xx (truth at every model step) and yy (observations at the analysis times) in "
+                     "DAPPER's HMM.simulate layout; every trial runs on it (default: a simulated truth per trial)")
+    lor.add_argument("--trials", type=_positive_int, default=1, help="trials: truths, or filter seeds on --truth "
+                     "(default 1)")
+    lor.add_argument("--ko", type=int, default=None, metavar="KO",
+                     help="index of the last observation (DAPPER's Ko; KO + 1 analyses; default the setting's 1000)")
+    lor.add_argument("--burn-in", type=float, default=None, metavar="T",
+                     help="analyses at times <= T are not scored (default the setting's: 16 / 20)")
+    lor.add_argument("--out", default="results/lorenz", help="results folder (default: results/lorenz)")
+    lor.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
+    _add_campaign_options(lor, seed=2012)
+    lor.set_defaults(func=_cmd_lorenz)
     return parser
 
 

@@ -1,0 +1,204 @@
+"""Tune on three truths, report on held-out truths: the issue-17 table, ours and DAPPER's on the same truths.
+
+Stage ``tune``: every method of ours runs each grid entry on the tuning truths
+(trials 100, 101, 102 of the campaign seed; ``--tune-ko`` analyses) and the entry
+with the lowest mean rmse.a over them is chosen per method and N.  Stage
+``heldout``: the chosen entries run on the held-out truths (trials 0..3, Ko = 1000),
+with DAPPER's EnKF('Sqrt') / LETKF and PartFilt at the options chosen for our
+enkf and pf (the same algorithms), each with its own filter seed.  Every run is
+one line of ``runs.jsonl`` in ``--out`` (a rerun skips the lines already there),
+two worker processes, BLAS one thread.  Prints the table: rmse.a mean +- sd over
+the held-out truths, [k] = runs that lost track (rmse.a > 2), kept in the mean.
+
+    python benchmarks/lorenz_heldout.py --setting sakov2012 --out results/lorenz_heldout63
+    python benchmarks/lorenz_heldout.py --setting sakov2008 --sizes 20,40 --out results/lorenz_heldout96
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from multiprocessing import Pool
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+GRIDS = {
+    "sakov2012": {
+        # DAPPER's suggested tuning of sakov2012 (EnKF('Sqrt', N=10, infl=1.02, rot=True): 0.60;
+        # PartFilt(N=100, reg=2.4, NER=0.3): 0.38), not re-tuned here (CPU budget; one entry = no tuning runs)
+        "enkf": [{"inflation": 1.02, "rotate": True}],
+        "pf": [{"threshold": 0.3, "regularization": 2.4}],
+        "etpf": [{"rejuvenation": 0.15}, {"rejuvenation": 0.3}, {"rejuvenation": 0.45}],
+        # the hybrid's ETKF stage needs inflation (with 1.0 its spread collapsed to 0.13 and it lost track)
+        "hybrid_etpf": [{"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
+                        {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
+                        {"alpha": 0.5, "rejuvenation": 0.2, "inflation": 1.02, "rotate": True}],
+    },
+    "sakov2008": {
+        # DAPPER's LETKF suggestion for sakov2008 (N=7: infl 1.04, rot, loc_rad 4); not re-tuned (CPU budget)
+        "enkf": [{"inflation": 1.04, "rotate": True, "radius": 4.0}],
+        "etpf": [{"rejuvenation": 0.2, "radius": 4.0}],
+        "hybrid_etpf": [{"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.04, "rotate": True, "radius": 4.0}],
+    },
+}
+TUNE_TRIALS = (100, 101, 102)
+HELDOUT_TRIALS = (0, 1, 2, 3)
+SEED = 2012
+
+
+def _key(job) -> str:
+    return json.dumps([job[k] for k in ("stage", "setting", "trial", "family", "method", "N", "options", "Ko")],
+                      sort_keys=True)
+
+
+def _truth(setting_name: str, trial: int, Ko: int, folder: Path):
+    from wasserstein_est.experiments.lorenz.experiment import truth_seed
+    from wasserstein_est.experiments.lorenz.settings import get_setting
+    from wasserstein_est.experiments.lorenz.truth import load_truth, simulate_truth
+
+    setting = get_setting(setting_name)
+    path = folder / f"truth_{setting_name}_{trial}.npz"
+    if not path.exists():
+        xx, yy = simulate_truth(setting, np.random.default_rng(truth_seed(SEED, trial)))
+        tmp = folder / f".tmp_{os.getpid()}_{path.name}"
+        np.savez(tmp, xx=xx, yy=yy)
+        os.replace(tmp, path)
+    xx, yy = load_truth(path, setting)
+    return setting.with_length(Ko=Ko), xx[:setting.dko * (Ko + 1) + 1], yy[:Ko + 1]
+
+
+def run_job(job: dict) -> dict:
+    from threadpoolctl import threadpool_limits
+
+    from _lorenz_dapper import dapper_run, patch_sqrt_transform
+    from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method
+    from wasserstein_est.experiments.lorenz.settings import METHOD_UPDATES
+
+    patch_sqrt_transform()
+    with threadpool_limits(1):
+        setting, xx, yy = _truth(job["setting"], job["trial"], job["Ko"], Path(job["folder"]))
+        ss = method_seed(SEED, job["trial"], job["family"] + job["method"], job["N"])
+        if job["family"] == "ours":
+            res = run_method(setting, METHOD_UPDATES[job["method"]], job["options"], job["N"], xx, yy,
+                             np.random.default_rng(ss))
+        else:
+            res = dapper_run(setting, job["method"], job["N"], job["options"], xx, yy,
+                             int(ss.generate_state(1)[0]))
+    out = {k: v for k, v in job.items() if k != "folder"}
+    out["key"] = _key(job)
+    out.update(res)
+    return out
+
+
+def _done(path: Path) -> dict:
+    runs = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            runs[r["key"]] = r
+    return runs
+
+
+def _execute(jobs, path: Path, workers: int) -> dict:
+    done = _done(path)
+    todo = [j for j in jobs if _key(j) not in done]
+    print(f"{len(jobs) - len(todo)} of {len(jobs)} runs already in {path}; running {len(todo)}", file=sys.stderr)
+    with open(path, "a") as fh, Pool(workers) as pool:
+        for i, r in enumerate(pool.imap_unordered(run_job, todo), 1):
+            fh.write(json.dumps(r) + "\n")
+            fh.flush()
+            done[r["key"]] = r
+            print(f"  {i}/{len(todo)} {r['stage']} {r['family']} {r['method']} N={r['N']} trial {r['trial']}: "
+                  f"rmse.a {r['rmse_a']} ({r['seconds']:.1f} s)", file=sys.stderr, flush=True)
+    return done
+
+
+def _score(vals):
+    v = [np.inf if x is None else x for x in vals]
+    return float(np.mean(v))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--setting", default="sakov2012", choices=("sakov2012", "sakov2008"))
+    p.add_argument("--sizes", default=None, help="comma-separated N (default 10,20,50,100 for L63, 20,40 for L96)")
+    p.add_argument("--methods", default=None, help="comma-separated subset of our methods (default: the grid's)")
+    p.add_argument("--tune-ko", type=int, default=200, help="Ko of the tuning runs (default 200, the issue's T)")
+    p.add_argument("--heldout", default=None, help="comma-separated held-out trials (default 0,1,2,3)")
+    p.add_argument("--ko", type=int, default=1000, help="Ko of the held-out runs (default 1000)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="results/lorenz_heldout")
+    args = p.parse_args(argv)
+    grid = GRIDS[args.setting]
+    methods = list(grid) if args.methods is None else args.methods.split(",")
+    sizes = [int(s) for s in (args.sizes or ("10,20,50,100" if args.setting == "sakov2012" else "20,40")).split(",")]
+    folder = Path(args.out)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "runs.jsonl"
+    base = {"setting": args.setting, "folder": str(folder)}
+    tune = [dict(base, stage="tune", trial=t, family="ours", method=m, N=N, options=o, Ko=args.tune_ko)
+            for N in sizes for m in methods if len(grid[m]) > 1 for o in grid[m] for t in TUNE_TRIALS]
+    done = _execute(tune, path, args.workers)
+    chosen = {}
+    for m in methods:
+        for N in sizes:
+            if len(grid[m]) == 1:
+                chosen[m, N] = grid[m][0]
+                continue
+            scores = [(_score([done[_key(dict(base, stage="tune", trial=t, family="ours", method=m, N=N, options=o,
+                                                Ko=args.tune_ko))]["rmse_a"] for t in TUNE_TRIALS]), i)
+                      for i, o in enumerate(grid[m])]
+            chosen[m, N] = grid[m][min(scores)[1]]
+            print(f"tuned {m} N={N}: {chosen[m, N]} (tuning rmse.a {min(scores)[0]:.3f}; grid "
+                  f"{', '.join(f'{s:.3f}' for s, _ in scores)})")
+    heldout = HELDOUT_TRIALS if args.heldout is None else tuple(int(t) for t in args.heldout.split(","))
+    held = []
+    for N in sizes:
+        for t in heldout:
+            for m in methods:
+                held.append(dict(base, stage="heldout", trial=t, family="ours", method=m, N=N, options=chosen[m, N],
+                                 Ko=args.ko))
+            for m in ("enkf", "pf"):
+                if m in methods:
+                    held.append(dict(base, stage="heldout", trial=t, family="dapper", method=m, N=N,
+                                     options=chosen[m, N], Ko=args.ko))
+    done = _execute(held, path, args.workers)
+    rows = {}
+    for j in held:
+        r = done[_key(j)]
+        rows.setdefault((j["family"], j["method"]), {}).setdefault(j["N"], []).append(r)
+    print(f"\n{args.setting}: held-out truths {heldout} (seed {SEED}), Ko = {args.ko}; rmse.a mean +- sd [lost track]; "
+          "mean wall time per run")
+    print("| method | " + " | ".join(f"N={N}" for N in sizes) + " |")
+    print("|---|" + "---|" * len(sizes))
+    for (fam, m), byN in rows.items():
+        cells = []
+        for N in sizes:
+            rs = byN.get(N, [])
+            if not rs:
+                cells.append("-")
+                continue
+            v = np.array([np.inf if r["rmse_a"] is None else r["rmse_a"] for r in rs])
+            lost = sum(bool(r["lost_track"]) for r in rs)
+            sec = np.mean([r["seconds"] for r in rs])
+            fin = v[np.isfinite(v)]
+            cell = f"{np.mean(fin):.3f} +- {np.std(fin, ddof=1) if fin.size > 1 else 0:.3f}" if fin.size else "failed"
+            if fin.size < v.size:
+                cell += f" ({v.size - fin.size} failed)"
+            cells.append(cell + (f" [{lost}]" if lost else "") + f" ({sec:.0f} s)")
+        name = ("DAPPER " + {"enkf": "EnKF-Sqrt/LETKF", "pf": "PartFilt"}[m]) if fam == "dapper" else m
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    (folder / "chosen.json").write_text(json.dumps({f"{m},{N}": o for (m, N), o in chosen.items()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
