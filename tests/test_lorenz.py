@@ -161,7 +161,7 @@ def test_truth_file_errors(truth_file, tmp_path):
     yo = np.empty(len(yy), dtype=object)
     yo[:] = list(yy)
     np.savez(obj, xx=xx, yy=yo)
-    with pytest.raises(ValueError, match=r"object array .* np\.stack\(yy\)\)"):
+    with pytest.raises(ValueError, match=r"object array .*np\.stack\(yy\)\)"):
         load_truth(obj, L63)
     with pytest.raises(ValueError, match="does not exist"):
         load_truth(tmp_path / "missing.npz", L63)
