@@ -22,7 +22,7 @@ def summarize(records: list[dict], config: LorenzConfig) -> dict:
     """
     methods = {}
     for name in config.methods:
-        entry = {k: {} for k in STATS + ("rmse_a_sd", "lost_track", "failed", "runs")}
+        entry = {k: {} for k in STATS + ("rmse_a_sd", "rmse_a_min", "rmse_a_max", "lost_track", "failed", "runs")}
         for N in config.ensemble_sizes:
             key = str(N)
             runs = [rec["runs"][name][key] for rec in records]
@@ -31,6 +31,8 @@ def summarize(records: list[dict], config: LorenzConfig) -> dict:
                 entry[stat][key] = float(np.mean(vals)) if vals else None
             ok = [r["rmse_a"] for r in runs if r["rmse_a"] is not None]
             entry["rmse_a_sd"][key] = float(np.std(ok, ddof=1)) if len(ok) > 1 else None
+            entry["rmse_a_min"][key] = float(np.min(ok)) if ok else None
+            entry["rmse_a_max"][key] = float(np.max(ok)) if ok else None
             entry["lost_track"][key] = int(sum(bool(r["lost_track"]) for r in runs))
             entry["failed"][key] = int(sum(r["failure"] is not None for r in runs))
             entry["runs"][key] = len(runs)
@@ -60,21 +62,24 @@ def format_summary(summary: dict) -> str:
 
 
 def figure_rmse(summary: dict, path: Path) -> None:
-    """rmse.a (mean, error bar one sd over trials) against N per method, log-log; lost-track counts marked."""
+    """rmse.a (mean, bar from the smallest to the largest trial) against N per method, log-log; lost-track counts."""
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter, ScalarFormatter
 
     fig, ax = plt.subplots(figsize=(6, 4))
     sizes = summary["ensemble_sizes"]
-    for name, e in summary["methods"].items():
+    k = len(summary["methods"])
+    for i, (name, e) in enumerate(summary["methods"].items()):
         Ns = [N for N in sizes if e["rmse_a"][str(N)] is not None]
+        xs = np.array(Ns, dtype=float) * 1.03 ** (i - (k - 1) / 2)  # methods side by side at each N
         m = np.array([e["rmse_a"][str(N)] for N in Ns])
-        sd = np.array([e["rmse_a_sd"][str(N)] or 0.0 for N in Ns])
-        line = ax.errorbar(Ns, m, yerr=sd, marker="o", capsize=3, label=name)
-        for N, v in zip(Ns, m):
+        lo = m - np.array([e["rmse_a_min"][str(N)] for N in Ns])
+        hi = np.array([e["rmse_a_max"][str(N)] for N in Ns]) - m
+        line = ax.errorbar(xs, m, yerr=[lo, hi], marker="o", capsize=3, label=name)
+        for N, x, v in zip(Ns, xs, m):
             lost = e["lost_track"][str(N)]
             if lost:
-                ax.annotate(f"[{lost}]", (N, v), textcoords="offset points", xytext=(4, 4), fontsize=8,
+                ax.annotate(f"[{lost}]", (x, v), textcoords="offset points", xytext=(4, 4), fontsize=8,
                             color=line[0].get_color())
     ax.axhline(summary["lost_track_threshold"], color="grey", lw=0.8, ls=":", label="lost track")
     ax.set_xscale("log")
@@ -83,8 +88,11 @@ def figure_rmse(summary: dict, path: Path) -> None:
         axis.set_major_formatter(ScalarFormatter())
         axis.set_minor_formatter(NullFormatter())
     ax.set_xticks(sizes)
+    top = max([v for e in summary["methods"].values() for v in e["rmse_a_max"].values() if v is not None] + [1.0])
+    bottom = min([v for e in summary["methods"].values() for v in e["rmse_a_min"].values() if v is not None] + [1.0])
+    ax.set_yticks([t for t in (0.1, 0.2, 0.3, 0.5, 1, 2, 5, 10, 20) if bottom / 1.5 <= t <= top * 1.5])
     ax.set_xlabel("ensemble size N")
-    ax.set_ylabel("rmse.a (time average after burn-in)")
+    ax.set_ylabel("rmse.a (mean over trials; bar: min to max)")
     ax.set_title(f"{summary['setting']}: {summary['trials']} trial(s), [k] = runs lost track")
     ax.legend(fontsize=8)
     fig.tight_layout()
