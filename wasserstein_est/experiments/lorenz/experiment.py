@@ -6,7 +6,8 @@ ensemble drawn from the setting's :math:`\mathcal N(x_0, \sigma_0^2 I)`, one for
 ``dko`` RK4 steps and one analysis per observation
 (:func:`~wasserstein_est.filtering.loop.run_filter` with an
 :class:`~wasserstein_est.types.ensemble.Ensemble`), and scores the analyses after the
-burn-in (:mod:`.stats`).  A run that raises is recorded with its error and counted as
+burn-in (:mod:`.stats`); the particle filter's analysis is scored before resampling (its
+importance-weighted forecast), as DAPPER's ``PartFilt`` assesses it.  A run that raises is recorded with its error and counted as
 lost track.
 
 Random streams: trial ``t`` draws its truth from ``SeedSequence(seed, spawn_key=(t, 0))``
@@ -130,8 +131,12 @@ def run_method(setting, update: str, options: dict, N: int, xx: np.ndarray, yy: 
         return {"rmse_a": None, "rmv_a": None, "energy_a": None, "rmse_f": None, "lost_track": True,
                 "seconds": time.perf_counter() - t0, "failure": f"{type(exc).__name__}: {exc}", "degenerate": None}
     seconds = time.perf_counter() - t0
-    members = np.stack([p.members for p in run.posteriors])
-    weights = np.stack([p.weights for p in run.posteriors])
+    if update == "pf":  # DAPPER's PartFilt assesses the analysis before resampling: the weighted forecast
+        members = np.stack([p.members for p in run.priors])
+        weights = np.stack([r.weights for r in run.results])
+    else:
+        members = np.stack([p.members for p in run.posteriors])
+        weights = np.stack([p.weights for p in run.posteriors])
     fmeans = np.stack([p.mean for p in run.priors])
     out = summarize_run(members, weights, xx[observation_steps(setting)], setting.scored(), fmeans)
     out["seconds"] = seconds
