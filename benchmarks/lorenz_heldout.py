@@ -10,8 +10,8 @@ one line of ``runs.jsonl`` in ``--out`` (a rerun skips the lines already there),
 two worker processes, BLAS one thread.  Prints the table: rmse.a mean +- sd over
 the held-out truths, [k] = runs that lost track (rmse.a > 2), kept in the mean.
 
-    python benchmarks/lorenz_heldout.py --setting sakov2012 --out results/lorenz_heldout63
-    python benchmarks/lorenz_heldout.py --setting sakov2008 --sizes 20,40 --out results/lorenz_heldout96
+    python benchmarks/lorenz_heldout.py --setting sakov2012 --sizes 10,100,20,50 --out results/lorenz_heldout63
+    python benchmarks/lorenz_heldout.py --setting sakov2008 --sizes 20 --heldout 0,1 --methods enkf,etpf,hybrid_etpf --out results/lorenz_heldout96
 """
 
 from __future__ import annotations
