@@ -52,7 +52,7 @@ def sqrt_transform(Yw: np.ndarray, dw: np.ndarray) -> tuple[np.ndarray, np.ndarr
     N = Yw.shape[-2]
     G = Yw @ np.swapaxes(Yw, -1, -2) + (N - 1) * np.eye(N)
     d, V = np.linalg.eigh(G)
-    w = np.einsum("...ij,...j,...kj,...kl,...l->...i", V, 1.0 / d, V, Yw, dw)
+    w = np.einsum("...ij,...j,...kj,...kl,...l->...i", V, 1.0 / d, V, Yw, dw, optimize=True)  # unoptimized: ~1000x
     T = (V * (np.sqrt(N - 1) / np.sqrt(d))[..., None, :]) @ np.swapaxes(V, -1, -2)
     return w, T
 
