@@ -62,25 +62,3 @@ def dapper_run(setting, method: str, N: int, options: dict, xx: np.ndarray, yy: 
     rmse = float(xp.avrgs.err.rms.a.val)
     return {"rmse_a": rmse, "rmv_a": float(xp.avrgs.spread.rms.a.val), "seconds": seconds,
             "lost_track": bool(not np.isfinite(rmse) or rmse > 2.0), "failure": None}
-
-
-def fast_sqrt_transform(Yw, dw):
-    """``enkf.sqrt_transform`` with the five-operand einsum contracted pairwise (``optimize=True``).
-
-    The library's unoptimized einsum loops over all four indices at once: about 1 s per LETKF
-    analysis on Lorenz-96 (40 local problems, N = 20), against 1 ms here; same numbers to round-off.
-    Patched in by the benchmark scripts only (reported to the integrator).
-    """
-    N = Yw.shape[-2]
-    G = Yw @ np.swapaxes(Yw, -1, -2) + (N - 1) * np.eye(N)
-    d, V = np.linalg.eigh(G)
-    w = np.einsum("...ij,...j,...kj,...kl,...l->...i", V, 1.0 / d, V, Yw, dw, optimize=True)
-    T = (V * (np.sqrt(N - 1) / np.sqrt(d))[..., None, :]) @ np.swapaxes(V, -1, -2)
-    return w, T
-
-
-def patch_sqrt_transform() -> None:
-    """Use :func:`fast_sqrt_transform` in the library's EnKF/LETKF (benchmark processes only)."""
-    from wasserstein_est.updates.ensemble import enkf
-
-    enkf.sqrt_transform = fast_sqrt_transform

@@ -40,7 +40,7 @@ def dapper_truth(setting, seed: int):
 def main(argv=None) -> int:
     from threadpoolctl import threadpool_limits
 
-    from _lorenz_dapper import dapper_run, patch_sqrt_transform
+    from _lorenz_dapper import dapper_run
     from _timing import machine_line, print_table
     from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method, warm_imports
     from wasserstein_est.experiments.lorenz.settings import default_options, get_setting
@@ -54,7 +54,6 @@ def main(argv=None) -> int:
     p.add_argument("--burn-in", type=float, default=None, help="default the setting's (16 / 20)")
     p.add_argument("--truth-seed", type=int, default=3000)
     args = p.parse_args(argv)
-    patch_sqrt_transform()
     warm_imports()
     setting = get_setting(args.setting).with_length(Ko=args.ko, burn_in=args.burn_in)
     sizes = [int(v) for v in (args.sizes or ("10,100" if args.setting == "sakov2012" else "20")).split(",")]

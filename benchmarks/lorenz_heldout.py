@@ -75,11 +75,9 @@ def _truth(setting_name: str, trial: int, Ko: int, folder: Path):
 def run_job(job: dict) -> dict:
     from threadpoolctl import threadpool_limits
 
-    from _lorenz_dapper import dapper_run, patch_sqrt_transform
+    from _lorenz_dapper import dapper_run
     from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method
     from wasserstein_est.experiments.lorenz.settings import METHOD_UPDATES
-
-    patch_sqrt_transform()
     with threadpool_limits(1):
         setting, xx, yy = _truth(job["setting"], job["trial"], job["Ko"], Path(job["folder"]))
         ss = method_seed(SEED, job["trial"], job["family"] + job["method"], job["N"])

@@ -74,12 +74,17 @@ for _ in range(T):
     ys.append(x + rng.normal(scale=np.sqrt(2.0), size=3))
 truth, ys = np.array(truth), np.array(ys)
 prior = we.Ensemble(np.array([1.509, -1.531, 25.46]) + np.sqrt(2.0) * rng.normal(size=(20, 3)))
+# The options are the benchmark's defaults at N = 20 (wasserstein_est.experiments.lorenz.settings.TUNED).
+from wasserstein_est.experiments.lorenz.settings import TUNED  # noqa: E402
+
+tuned = {name: TUNED["sakov2012"][name][20] for name in ("enkf", "pf", "etpf", "hybrid_etpf")}
 methods = {
-    "EnKF (sqrt, infl 1.02)": dict(update="enkf", inflation=1.02),
-    "PF (reg 2.4, NER 0.3)": dict(update="pf", regularization=2.4, threshold=0.3),
-    "ETPF (rejuvenation 0.3)": dict(update="etpf", rejuvenation=0.3),
-    "hybrid ETPF-ETKF (alpha 0.3)": dict(update="hybrid_etpf", alpha=0.3, inflation=1.02, rejuvenation=0.1),
+    "EnKF (square root)": dict(update="enkf", **tuned["enkf"]),
+    "PF (bootstrap, regularized)": dict(update="pf", **tuned["pf"]),
+    "ETPF (+ rejuvenation)": dict(update="etpf", **tuned["etpf"]),
+    "hybrid ETPF -> ETKF": dict(update="hybrid_etpf", **tuned["hybrid_etpf"]),
 }
+print({k: v for k, v in tuned.items()})
 print(f"{'method':32s} rmse.a   spread")
 for name, opts in methods.items():
     run = we.run_filter(prior, dyn, meas, ys, rng=7, **opts)
