@@ -217,6 +217,19 @@ def test_perturbed_observations_agree_with_kalman_in_the_large_ensemble_limit():
     np.testing.assert_allclose(step.posterior.cov, kf.cov, atol=0.03)  # sampling error ~ 1/sqrt(N)
 
 
+@pytest.mark.parametrize("N, m", [(30, 3), (8, 3), (5, 6)])
+def test_svd_and_eigendecomposition_forms_of_the_square_root_agree(N, m):
+    from wasserstein_est.updates.ensemble import enkf
+
+    rng = np.random.default_rng(N + m)
+    Y, d = rng.normal(size=(N, m)), rng.normal(size=m)
+    w, T = enkf.sqrt_transform(Y, d)
+    G = Y @ Y.T + (N - 1) * np.eye(N)  # the module docstring's definitions, by brute force
+    np.testing.assert_allclose(w, np.linalg.solve(G, Y @ d), rtol=1e-10, atol=1e-12)
+    evals, V = np.linalg.eigh(G)
+    np.testing.assert_allclose(T, np.sqrt(N - 1) * (V / np.sqrt(evals)) @ V.T, rtol=1e-10, atol=1e-12)
+
+
 def test_letkf_with_an_unbounded_radius_is_the_etkf():
     X = cloud(12, 5, 15)
     meas = we.LinearMeasurement(np.eye(5), 0.3 * np.eye(5))

@@ -48,8 +48,22 @@ def _gaussian_evidence(Yw: np.ndarray, dw: np.ndarray, L: np.ndarray) -> float:
 
 def sqrt_transform(Yw: np.ndarray, dw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     r"""The ETKF's mean weights :math:`w` (..., N) and transform :math:`T` (..., N, N) from whitened
-    observed anomalies Yw (..., N, m) and innovation dw (..., m) (module docstring)."""
-    N = Yw.shape[-2]
+    observed anomalies Yw (..., N, m) and innovation dw (..., m) (module docstring).
+
+    With more members than observations (N > m) it works from the thin SVD
+    :math:`Y = U \operatorname{diag}(s) V^T` (DAPPER's ``'Sqrt svd'``):
+    :math:`w = U \operatorname{diag}(s / (s^2 + N - 1)) V^T \delta` and
+    :math:`T = I + U \operatorname{diag}(\sqrt{N-1}/\sqrt{s^2 + N - 1} - 1) U^T`, which costs
+    :math:`O(N m^2)` instead of the :math:`O(N^3)` of the eigendecomposition of :math:`G`.
+    """
+    N, m = Yw.shape[-2], Yw.shape[-1]
+    if N > m:
+        U, s, Vt = np.linalg.svd(Yw, full_matrices=False)  # (..., N, m), (..., m), (..., m, m)
+        c = s**2 + (N - 1)
+        w = np.einsum("...ij,...j->...i", U, s / c * np.einsum("...jk,...k->...j", Vt, dw))
+        f = np.sqrt(N - 1) / np.sqrt(c) - 1.0
+        T = np.eye(N) + (U * f[..., None, :]) @ np.swapaxes(U, -1, -2)
+        return w, T
     G = Yw @ np.swapaxes(Yw, -1, -2) + (N - 1) * np.eye(N)
     d, V = np.linalg.eigh(G)
     w = np.einsum("...ij,...j,...kj,...kl,...l->...i", V, 1.0 / d, V, Yw, dw, optimize=True)  # unoptimized: ~1000x

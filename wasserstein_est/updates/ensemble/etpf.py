@@ -81,7 +81,8 @@ def exact_coupling(w: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, str]:
     import ot
 
     N = w.shape[0]
-    T, log = ot.emd(w, np.full(N, 1.0 / N), _scaled(M), log=True)
+    # the marginals sum to one by construction (weights normalized in bayes_weights): POT's check is skipped
+    T, log = ot.emd(w, np.full(N, 1.0 / N), _scaled(M), log=True, center_dual=False, check_marginals=False)
     status = "ok" if log.get("result_code", 1) == 1 else f"emd: {log.get('warning')}"
     return T, status
 
