@@ -1,6 +1,6 @@
 """
 The ensemble transform particle filter: one analysis drawn, then a short Lorenz-63 run
-====================================================================================
+======================================================================================
 
 The ETPF replaces the particle filter's resampling by optimal transport: the forecast
 members, reweighted by Bayes' rule, are moved onto an equally weighted ensemble through
@@ -36,8 +36,13 @@ y = x_true + rng.normal(scale=np.sqrt(2.0), size=3)
 
 step = we.etpf_update(we.Ensemble(members), meas, y)
 print(f"effective sample size {step.effective_size:.1f} of 40")
-print("analysis mean - importance-weighted mean:",
-      np.abs(step.posterior.mean - step.weights @ members).max())
+# Checks against the LP's definition: the plan's marginals, and the mean it implies.
+gap = np.abs(step.posterior.mean - step.weights @ members).max()
+marginals = max(np.abs(step.coupling.sum(axis=1) - step.weights).max(), np.abs(step.coupling.sum(axis=0) - 1 / 40).max())
+print(("PASS" if gap < 1e-10 * np.abs(members).max() else "FAIL")
+      + f": analysis mean - importance-weighted mean = {gap:.1e}")
+print(("PASS" if marginals < 1e-12 else "FAIL") + f": the plan's rows sum to the weights, its columns to 1/N "
+      f"(largest error {marginals:.1e})")
 
 # %%
 # The plan: row i is forecast member i (sorted by weight), column j analysis member j.
