@@ -1,6 +1,6 @@
 """
 The ensemble transform particle filter: one analysis drawn, then a short Lorenz-63 run
-====================================================================================
+======================================================================================
 
 The ETPF replaces the particle filter's resampling by optimal transport: the forecast
 members, reweighted by Bayes' rule, are moved onto an equally weighted ensemble through

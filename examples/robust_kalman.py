@@ -7,7 +7,7 @@ at every step, :math:`A_t = A + \\Delta_t` (Shafieezadeh-Abadeh et al., NeurIPS 
 Fig. 4, the "large time-varying" setting of Sayed's system).  The Wasserstein filter
 replaces the Kalman update by the minimax estimator over all Gaussians within W2
 distance :math:`\\rho` of the nominal joint distribution of state and measurement
-(:func:`~wasserstein_est.updates.robust.update.wdr_update`, Frank-Wolfe); the KL filter
+(:func:`~wasserstein_est.wdr_update`, Frank-Wolfe); the KL filter
 (Levy and Nikoukhah) inflates the predicted covariance to a KL ball of radius
 :math:`c`.  This story is a small version of the paper's experiment (T = 200 steps,
 12 trials instead of 1000 and 500), run with the functions of
@@ -36,7 +36,17 @@ n_trials = 12
 config = ex.RobustConfig(T=200, settings=("large_tv",), rhos=(0.1, 0.15, 0.2))
 records = ex.trials_block(config, range(n_trials))
 summary = ex.summarize(records)
-print(ex.report_table(summary))
+
+
+def aligned(markdown: str) -> str:
+    """The report's Markdown table as plain columns (the gallery shows printed text as it is)."""
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in markdown.splitlines()
+            if not set(line) <= set("|-: ")]
+    widths = [max(len(row[j]) for row in rows) for j in range(len(rows[0]))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)
+
+
+print(aligned(ex.report_table(summary)))
 s = summary["large_tv"]
 
 # %%

@@ -2,7 +2,7 @@
 A whole filter: run_filter on a constant-velocity target, checked against FilterPy
 ==================================================================================
 
-:func:`~wasserstein_est.filtering.loop.run_filter` alternates the prediction through the
+:func:`~wasserstein_est.run_filter` alternates the prediction through the
 dynamics and a measurement update (here the Kalman update of Theorem 1) over a whole
 measurement record.  This story tracks a target moving in the plane with a
 constant-velocity model, position-only measurements and a gap of 15 steps without

@@ -12,7 +12,7 @@ What is guaranteed
   unless ``resume`` (continue it) or ``force`` (discard it) is given; ``resume``
   without a readable ``config.json`` is refused and leaves every file as it is.
 - *Nothing foreign is mixed in.*  Every record carries the campaign's
-  ``fingerprint`` (:func:`fingerprint`: a hash of the configuration, seed
+  ``fingerprint`` (:func:`~wasserstein_est.experiments.campaign.fingerprint`: a hash of the configuration, seed
   included).  On resume each line is validated: UTF-8 JSON object, ``trial`` an
   integer in range, one record per trial, matching fingerprint, and the
   experiment's own ``validate(config, record)`` (e.g. all steps present).  A
@@ -58,7 +58,7 @@ resume=False, force=False, validate=None, progress=None, notify=None)``
 returns the records sorted by trial.  ``progress(done, total)`` is called at the
 start and after each trial; ``notify(message)`` receives one-line reports
 (rejected records, a stale lock taken over); without it they are issued as
-:class:`CampaignWarning`.  The library never prints.
+:class:`~wasserstein_est.experiments.campaign.CampaignWarning`.  The library never prints.
 """
 
 from __future__ import annotations
@@ -188,7 +188,7 @@ def scan_trials(path, *, n_trials: int | None = None, fp: str | None = None, val
     n_trials : int, optional
         Trials ``0 .. n_trials - 1`` are in range.
     fp : str, optional
-        The campaign's :func:`fingerprint`; records with another one are rejected.
+        The campaign's :func:`~wasserstein_est.experiments.campaign.fingerprint`; records with another one are rejected.
     validate : callable, optional
         ``validate(config, record)`` raising ValueError (KeyError, TypeError, IndexError) if incomplete.
     config : optional
@@ -621,7 +621,7 @@ def run_campaign(
     Parameters
     ----------
     config : dataclass instance
-        Saved as ``config.json``; its hash is the campaign's :func:`fingerprint`.
+        Saved as ``config.json``; its hash is the campaign's :func:`~wasserstein_est.experiments.campaign.fingerprint`.
     trial_fn : callable
         ``trial_fn(config, trial) -> dict`` of JSON data; module-level (picklable) for workers.
         The engine adds ``"trial"``, ``"fingerprint"`` and ``"checksum"`` to each record.
@@ -643,7 +643,7 @@ def run_campaign(
     progress : callable, optional
         ``progress(done, total)``, at the start and after each finished trial.
     notify : callable, optional
-        ``notify(message)`` for one-line reports; default: a :class:`CampaignWarning`.
+        ``notify(message)`` for one-line reports; default: a :class:`~wasserstein_est.experiments.campaign.CampaignWarning`.
 
     Returns
     -------

@@ -1,4 +1,4 @@
-r"""A whole trajectory: :func:`run_filter` alternates :func:`~wasserstein_est.filtering.prediction.predict` and an update.
+r"""A whole trajectory: :func:`~wasserstein_est.run_filter` alternates :func:`~wasserstein_est.predict` and an update.
 
 For measurements :math:`y_0, \dots, y_{T-1}` the loop is (FilterPy's
 ``batch_filter`` order; ``update_first=True`` swaps the two lines)
@@ -29,7 +29,7 @@ An update is a callable ``update(prior, meas, y, **kwargs)`` returning either
   ``status`` (str, a solver's status).
 
 :data:`UPDATES` maps the built-in names to such callables; a new estimator
-plugs in with one entry there, or is passed to :func:`run_filter` directly.
+plugs in with one entry there, or is passed to :func:`~wasserstein_est.run_filter` directly.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ from ..updates.w2map import w2map_update
 
 
 def _ngsf(prior, meas, y, **kwargs):
-    """:func:`~wasserstein_est.programs.ngsf.ngsf_update`, imported on first use (it loads CasADi)."""
+    """:func:`~wasserstein_est.ngsf_update`, imported on first use (it loads CasADi)."""
     from ..programs.ngsf import ngsf_update
 
     return ngsf_update(prior, meas, y, **kwargs)
@@ -137,7 +137,7 @@ def apply_update(update: Callable, prior, meas, y, **kwargs) -> UpdateOutcome:
 
 @dataclass(frozen=True)
 class FilterRun:
-    """The result of :func:`run_filter` over T steps (arrays read-only)."""
+    """The result of :func:`~wasserstein_est.run_filter` over T steps (arrays read-only)."""
 
     posteriors: tuple  #: belief after step k (the prediction where there was no measurement)
     priors: tuple  #: belief before the update of step k
@@ -231,7 +231,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         p(x_k \mid y_{<k}) = \textstyle\int p(x_k \mid x_{k-1})\, p(x_{k-1} \mid y_{<k})\, dx_{k-1},
         \qquad p(x_k \mid y_{\le k}) = \mathcal U\big(p(x_k \mid y_{<k}), y_k\big),
 
-    the prediction by :func:`~wasserstein_est.filtering.prediction.predict` and the update
+    the prediction by :func:`~wasserstein_est.predict` and the update
     :math:`\mathcal U` by ``update``; the log-likelihood is
     :math:`\sum_k \log p(y_k \mid y_{<k})` over the measured steps.
 
@@ -240,12 +240,12 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     belief : Gaussian, GaussianMixture, Ensemble, GaussianTrials or MixtureTrials
         The belief before step 0 (before its prediction; with
         ``update_first=True``, the prior of the first update).  An
-        :class:`~wasserstein_est.types.ensemble.Ensemble` is predicted member by
+        :class:`~wasserstein_est.Ensemble` is predicted member by
         member and goes with the ensemble updates (``"enkf"``, ``"pf"``,
         ``"etpf"``, ``"hybrid_etpf"``); pass ``rng=`` (one stream for the run)
         and ``predict_options={"rng": ...}`` for process noise.  Stacked
         trials (:mod:`wasserstein_est.filtering.trials`) run
-        :func:`~wasserstein_est.filtering.trials.run_filter_trials` and return its
+        :func:`~wasserstein_est.run_filter_trials` and return its
         ``TrialsRun``.
     dynamics : LinearDynamics, NonlinearDynamics, a sequence of T of them, or a callable k -> one
         Step k predicts with ``dynamics[k]`` (time-varying F and Q).  With
@@ -261,7 +261,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         ``"pf"``, ``"etpf"``, ``"hybrid_etpf"``) or
         any ``update(prior, meas, y, **kwargs)`` (the update protocol).
     predict_method : str, optional
-        ``method`` of :func:`~wasserstein_est.filtering.prediction.predict` (default:
+        ``method`` of :func:`~wasserstein_est.predict` (default:
         exact for linear, unscented for nonlinear dynamics).
     update_first : bool, default False
         Update with :math:`y_k` before predicting (the belief is then the
@@ -421,7 +421,7 @@ def _check_kalman_options(covariance_form: str = "joseph", linearization: str = 
 
 
 #: How many distinct covariances (predictions and covariance parts, each) the linear Kalman loop of
-#: :func:`run_filter` keeps for reuse: the transient (tens of steps) plus a floating-point cycle.
+#: :func:`~wasserstein_est.run_filter` keeps for reuse: the transient (tens of steps) plus a floating-point cycle.
 _REUSE_LIMIT = 256
 
 
@@ -455,11 +455,11 @@ _MODEL_LIMIT = 64
 def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                        update_first: bool, *, covariance_form: str = "joseph", linearization: str = "unscented",
                        unscented_params: dict | None = None) -> FilterRun:
-    """:func:`run_filter` for a Gaussian, linear dynamics and sensors (per step) and the Kalman update.
+    """:func:`~wasserstein_est.run_filter` for a Gaussian, linear dynamics and sensors (per step) and the Kalman update.
 
     The same recursion as the general loop, on arrays validated once: the
     prediction :math:`F x`, :math:`F P F^T + Q` inline and the update by the
-    LAPACK kernel of :func:`~wasserstein_est.updates.kalman.kalman_step`.  Wherever
+    LAPACK kernel of :func:`~wasserstein_est.kalman_step`.  Wherever
     the kernel declines (data outside its benign range) or a prediction is
     not finite, the step runs the general functions, which raise their own
     errors or return their guarded results; so the outcome equals the

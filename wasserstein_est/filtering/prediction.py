@@ -1,7 +1,7 @@
 r"""The prediction step: a Gaussian or Gaussian-mixture belief pushed through the dynamics.
 
 For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
-:class:`~wasserstein_est.types.gaussian.Gaussian`) and the dynamics
+:class:`~wasserstein_est.Gaussian`) and the dynamics
 :math:`x' = f(x) + w`, :math:`w \sim \mathcal N(0, Q)`:
 
 ``"exact"`` (linear dynamics :math:`f(x) = F x + B u`)
@@ -14,21 +14,21 @@ For a belief :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (one component for a
     :math:`x_i' = f(x_i)`, :math:`P_i' = J_i P_i J_i^T + Q` with
     :math:`J_i = \partial f/\partial x\,(x_i)`.
 ``"unscented"`` (per component)
-    the unscented transform (:func:`~wasserstein_est.models.unscented.unscented_transform`)
+    the unscented transform (:func:`~wasserstein_est.unscented_transform`)
     of :math:`\mathcal N(x_i, P_i)` through :math:`f`, plus :math:`Q`.
 ``"monte-carlo"`` (the paper's scheme, Section IV)
     draw :math:`N` samples of the belief, propagate each through :math:`f`,
     add process noise when :math:`Q \ne 0`, and fit an :math:`M`-component
     full-covariance Gaussian mixture to the cloud by expectation-maximization
     (scikit-learn's ``GaussianMixture``).  The result is a mixture whatever
-    the belief; :func:`predict_monte_carlo` also returns the particles.
+    the belief; :func:`~wasserstein_est.predict_monte_carlo` also returns the particles.
     This is the prediction the Duffing experiment uses.
 
 EM's fixed point preserves the first two moments of the cloud: the fitted
 mixture's mean is the particles' mean and its covariance their (biased)
 covariance plus ``reg_covar`` times the identity -- in
-:func:`predict_monte_carlo`, the identity in units of each coordinate's
-standard deviation (rounded to a power of two; :func:`coordinate_scales`).
+:func:`~wasserstein_est.predict_monte_carlo`, the identity in units of each coordinate's
+standard deviation (rounded to a power of two; :func:`~wasserstein_est.filtering.prediction.coordinate_scales`).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class MixtureFit:
 
 @dataclass(frozen=True)
 class MonteCarloPrediction:
-    """The result of :func:`predict_monte_carlo`."""
+    """The result of :func:`~wasserstein_est.predict_monte_carlo`."""
 
     mixture: GaussianMixture  #: the refitted M-component mixture (the predicted belief)
     particles: np.ndarray  #: the propagated samples, process noise included, (N, n), read-only
@@ -225,7 +225,7 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     reg_covar, max_iter, tol, n_init
         EM options of scikit-learn's ``GaussianMixture`` (its defaults).
         EM runs on the particles divided per coordinate by a power of two
-        near their standard deviation (:func:`coordinate_scales`), so
+        near their standard deviation (:func:`~wasserstein_est.filtering.prediction.coordinate_scales`), so
         ``reg_covar`` is relative: :math:`r s_i^2` is added to coordinate
         i's variance, and the prediction does not depend on the units.
     init_params : {"kmeans", "belief", "k-means++", "random", "random_from_data"}
@@ -285,7 +285,7 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
 def coordinate_scales(points: np.ndarray) -> np.ndarray:
     r"""Per coordinate the power of two nearest the cloud's standard deviation (1 where it is 0).
 
-    :func:`predict_monte_carlo` fits EM to ``points / scales`` and scales the
+    :func:`~wasserstein_est.predict_monte_carlo` fits EM to ``points / scales`` and scales the
     fit back (both exact), so that scikit-learn's absolute ``reg_covar`` acts
     as a relative one, :math:`r\, s_i^2` on coordinate i: the prediction does
     not depend on the units.  A cloud whose standard deviations are within
@@ -367,8 +367,8 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
     Parameters
     ----------
     belief : Gaussian, GaussianMixture or Ensemble
-        An :class:`~wasserstein_est.types.ensemble.Ensemble` moves member by
-        member (:func:`predict_ensemble`; ``method`` must be None, ``rng``
+        An :class:`~wasserstein_est.Ensemble` moves member by
+        member (:func:`~wasserstein_est.filtering.prediction.predict_ensemble`; ``method`` must be None, ``rng``
         draws the process noise).
     dynamics : LinearDynamics or NonlinearDynamics
     method : {"exact", "first-order", "unscented", "monte-carlo"}, optional
@@ -378,11 +378,11 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
     u : array-like (k,), optional
         Control input of linear dynamics with ``B``.
     unscented_params : dict, optional
-        Keyword options of :func:`~wasserstein_est.models.unscented.unscented_transform`
+        Keyword options of :func:`~wasserstein_est.unscented_transform`
         (sigma-point parameters) for ``"unscented"``.
     **monte_carlo
         For ``"monte-carlo"``: ``n_samples``, ``n_components``, ``rng`` and
-        the EM options of :func:`predict_monte_carlo`.
+        the EM options of :func:`~wasserstein_est.predict_monte_carlo`.
 
     Returns
     -------

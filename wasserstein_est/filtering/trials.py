@@ -26,7 +26,7 @@ raises its documented error, prefixed with ``trial b:``.  So the batched
 results equal the per-trial loop to round-off.
 
 A row of measurements that is all NaN is a missing measurement (prediction
-only) for that trial, as in :func:`~wasserstein_est.filtering.loop.run_filter`.
+only) for that trial, as in :func:`~wasserstein_est.run_filter`.
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ class GaussianTrials(_Frozen):
         return self._means.shape[1]
 
     def trial(self, b: int) -> Gaussian:
-        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.Gaussian`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.Gaussian`."""
         return Gaussian._trusted(self._means[b], self._covs[b])
 
     def __repr__(self) -> str:
@@ -205,7 +205,7 @@ class MixtureTrials(_Frozen):
         return self._means.shape[2]
 
     def trial(self, b: int) -> GaussianMixture:
-        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.GaussianMixture`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.GaussianMixture`."""
         return GaussianMixture._trusted(self._weights[b], self._means[b], self._covs[b])
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -442,7 +442,7 @@ def _retry(b: int, fn):
 
 
 def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Kalman update (:func:`~wasserstein_est.updates.kalman.kalman_update`) of B trials at once.
+    r"""The Kalman update (:func:`~wasserstein_est.kalman_update`) of B trials at once.
 
     .. math:: x_b^+ = x_b + K_b(y_b - C x_b), \quad
               P_b^+ = (I - K_b C) P_b (I - K_b C)^T + K_b R K_b^T, \quad
@@ -490,7 +490,7 @@ def _kalman_trials(means, covs, meas, Yv, measured, cache: dict | None = None) -
 
 
 def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.updates.gsf.gsf_update`) of B trials at once.
+    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.gsf_update`) of B trials at once.
 
     Every component of every trial gets its Kalman update; the weights are
     reweighted in the log domain per trial (the paper's eq. (lamu)):
@@ -549,7 +549,7 @@ def _gsf_trials(w, means, covs, meas, Yv, measured, cache: dict | None = None) -
 
 
 def predict_trials(belief, dynamics: LinearDynamics):
-    r"""The exact linear prediction (:func:`~wasserstein_est.filtering.prediction.predict`) of B trials at once.
+    r"""The exact linear prediction (:func:`~wasserstein_est.predict`) of B trials at once.
 
     .. math:: x_{bi}' = F x_{bi}, \qquad P_{bi}' = F P_{bi} F^T + Q, \quad \text{weights unchanged.}
 
@@ -608,7 +608,7 @@ class TrialsRun:
 
 def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement, ys, *,
                       update_first: bool = False) -> TrialsRun:
-    r""":func:`~wasserstein_est.filtering.loop.run_filter` for B trials at once (Kalman or GSF).
+    r""":func:`~wasserstein_est.run_filter` for B trials at once (Kalman or GSF).
 
     Each step predicts every trial with :func:`predict_trials` and updates
     with :func:`kalman_update_trials` (a :class:`GaussianTrials` belief) or
@@ -710,7 +710,7 @@ def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray
 
     Each of those runs its first steps in the exact two-part form
     (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`, as
-    :func:`~wasserstein_est.filtering.loop.run_filter` does) and the rest in the
+    :func:`~wasserstein_est.run_filter` does) and the rest in the
     batched loop as a trial of its own; the other trials run batched
     together.  The results are put back in trial order.
     """

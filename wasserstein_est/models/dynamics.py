@@ -6,10 +6,10 @@ applies the measurement update.  Two models, both immutable:
 
 :class:`LinearDynamics`
     :math:`x' = F x + B u + w`, :math:`w \sim \mathcal N(0, Q)`; predicted
-    exactly by :func:`~wasserstein_est.filtering.prediction.predict`.
+    exactly by :func:`~wasserstein_est.predict`.
 :class:`NonlinearDynamics`
     :math:`x' = f(x) + w`, :math:`w \sim \mathcal N(0, Q)`; ``f`` is traced
-    once with a CasADi symbol (as :class:`~wasserstein_est.models.nonlinear.NonlinearMeasurement`
+    once with a CasADi symbol (as :class:`~wasserstein_est.NonlinearMeasurement`
     traces ``g``), which gives the automatic Jacobian :math:`\partial f/\partial x`
     of the first-order (EKF) prediction and a compiled map over batches of
     points (sigma points, particles).
@@ -201,7 +201,7 @@ class NonlinearDynamics(_Frozen):
         Maps points (N, n) to their images (N, n) in one call (e.g. a
         NumPy integrator over a particle cloud).  Used for every batch
         evaluation instead of the traced map; checked against ``f`` at two
-        probe points (relative tolerance :data:`VECTORIZED_RTOL`).
+        probe points (relative tolerance :data:`~wasserstein_est.models.dynamics.VECTORIZED_RTOL`).
 
     Notes
     -----

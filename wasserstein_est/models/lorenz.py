@@ -105,7 +105,7 @@ def _symbolic(tendency: Callable, n: int) -> Callable:
 
 
 def lorenz63_dynamics(dt: float = 0.01, steps: int = 1, Q=None) -> NonlinearDynamics:
-    r"""Lorenz-63 as :class:`~wasserstein_est.models.dynamics.NonlinearDynamics`: ``steps`` RK4 steps of ``dt``.
+    r"""Lorenz-63 as :class:`~wasserstein_est.NonlinearDynamics`: ``steps`` RK4 steps of ``dt``.
 
     Parameters
     ----------
@@ -140,7 +140,7 @@ def lorenz63_dynamics(dt: float = 0.01, steps: int = 1, Q=None) -> NonlinearDyna
 
 def lorenz96_dynamics(n: int = 40, forcing: float = 8.0, dt: float = 0.05, steps: int = 1,
                       Q=None) -> NonlinearDynamics:
-    r"""Lorenz-96 with ``n`` sites as :class:`~wasserstein_est.models.dynamics.NonlinearDynamics`.
+    r"""Lorenz-96 with ``n`` sites as :class:`~wasserstein_est.NonlinearDynamics`.
 
     Parameters
     ----------

@@ -6,8 +6,8 @@ Each prior component :math:`\mathcal N(x_i, P_i)` is given its own affine model
 .. math:: y \approx C_i x + b_i + n_i, \qquad n_i \sim \mathcal N(0, R + \Omega_i),
 
 after which every linear machinery of the package applies unchanged
-(:func:`~wasserstein_est.updates.gsf.gsf_update`, :func:`~wasserstein_est.updates.kalman.kalman_update`,
-the cvxpy programs, :func:`~wasserstein_est.programs.ngsf.ngsf_update`).  Two ways:
+(:func:`~wasserstein_est.gsf_update`, :func:`~wasserstein_est.kalman_update`,
+the cvxpy programs, :func:`~wasserstein_est.ngsf_update`).  Two ways:
 
 ``"first-order"`` (extended Kalman / Gaussian-sum filter)
     :math:`C_i = \partial g/\partial x\,(x_i)`, :math:`b_i = g(x_i) - C_i x_i`,

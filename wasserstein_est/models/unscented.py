@@ -13,7 +13,7 @@ These are FilterPy's ``MerweScaledSigmaPoints`` and Stone Soup's
 ``gauss2sigma`` (whose ``UnscentedKalmanUpdater`` defaults are
 :math:`\alpha = 0.5, \beta = 2, \kappa = 3 - n`).
 
-Defaults :math:`\alpha = 1, \beta = 2, \kappa = 0` (:data:`DEFAULT_PARAMS`):
+Defaults :math:`\alpha = 1, \beta = 2, \kappa = 0` (:data:`~wasserstein_est.models.unscented.DEFAULT_PARAMS`):
 :math:`\lambda = 0`, so :math:`W^m_0 = 0` and every weight is non-negative for
 every :math:`n`; the statistical linearization's error covariance
 :math:`\Omega` (:mod:`wasserstein_est.models.nonlinear`) is then PSD.  A negative
@@ -40,7 +40,7 @@ DEFAULT_PARAMS = {"alpha": 1.0, "beta": 2.0, "kappa": 0.0}
 
 
 def check_unscented_params(params, n: int, name: str = "unscented_params") -> tuple[float, float, float]:
-    """Validate a dict of sigma-point parameters (missing keys take :data:`DEFAULT_PARAMS`).
+    """Validate a dict of sigma-point parameters (missing keys take :data:`~wasserstein_est.models.unscented.DEFAULT_PARAMS`).
 
     Returns
     -------
@@ -132,7 +132,7 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, *, alpha: float = 1.0, beta:
     mean : ndarray (n,) or (M, n)
     cov : ndarray (n, n) or (M, n, n)
     alpha, beta, kappa : float
-        Validated by :func:`check_unscented_params`.
+        Validated by :func:`~wasserstein_est.models.unscented.check_unscented_params`.
 
     Returns
     -------
@@ -204,7 +204,7 @@ def unscented_transform(fn, mean: np.ndarray, cov: np.ndarray, *, alpha: float =
     mean : ndarray (n,)
     cov : ndarray (n, n)
     alpha, beta, kappa : float
-        Sigma-point parameters; defaults :data:`DEFAULT_PARAMS`.
+        Sigma-point parameters; defaults :data:`~wasserstein_est.models.unscented.DEFAULT_PARAMS`.
     mean_fn : callable, optional
         ``mean_fn(Y, wm)`` for Y (k, n'): the weighted mean, for outputs that are
         not in a vector space (angles); default ``wm @ Y``.

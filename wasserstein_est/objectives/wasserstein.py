@@ -103,7 +103,7 @@ def bures_w2_squared(m1: np.ndarray, A: np.ndarray, m2: np.ndarray, B: np.ndarra
     -------
     ndarray (...)
         :math:`W_2^2`, clipped at zero against round-off; computed on data
-        scaled by a power of two (:func:`bures_w2_scaled`), so it is inf only
+        scaled by a power of two (:func:`~wasserstein_est.objectives.wasserstein.bures_w2_scaled`), so it is inf only
         where :math:`W_2^2` itself exceeds float64's range.
     """
     d, s = bures_w2_scaled(m1, A, m2, B)

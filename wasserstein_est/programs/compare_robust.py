@@ -2,9 +2,9 @@ r"""The robust instances (``problems/robust/``) in ``wasserstein-est compare``: 
 
 Rows have the columns of :data:`~wasserstein_est.programs.compare.COLUMNS`:
 
-- ``frank_wolfe``: :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe`
+- ``frank_wolfe``: :func:`~wasserstein_est.wdr_frank_wolfe`
   at its default tolerance (relative duality gap :math:`10^{-12}`);
-- ``cvxpy/<SOLVER>``: :func:`~wasserstein_est.programs.wdr_sdp.solve_wdr_sdp`
+- ``cvxpy/<SOLVER>``: :func:`~wasserstein_est.solve_wdr_sdp`
   with each chosen solver that handles PSD cones (:data:`SDP_SOLVERS`),
   Clarabel at :data:`~wasserstein_est.programs.wdr_sdp.CLARABEL_TIGHT`, the
   others at their defaults.

@@ -219,7 +219,7 @@ def _unit(*magnitudes) -> float:
 
 #: The prior-mean term x x^T is dropped (the program solved about the origin) when it exceeds the
 #: spread by this factor: its rounding would then swamp eight digits of the spread (and at
-#: |x| ~ 1e154 overflow); below it the program keeps the paper's moments as they are.
+#: ``|x| ~ 1e154`` overflow); below it the program keeps the paper's moments as they are.
 MEAN_SWAMP_RATIO = 1e8
 
 
@@ -251,13 +251,13 @@ def solve_kalman_w2(
         Prior mean and error covariance.
     meas : LinearMeasurement
     estimate_cov, cross_moment : array-like (n, n), optional
-        See :func:`~wasserstein_est.objectives.costs.joint_second_moment`.  With a
+        See :func:`~wasserstein_est.joint_second_moment`.  With a
         non-zero ``cross_moment`` the paper's closed form no longer applies;
         the program still returns the best linear map, and the reference is
-        the normal equations (:func:`normal_equations_gains`).
+        the normal equations (:func:`~wasserstein_est.programs.linear_map.normal_equations_gains`).
     solver : str
         Any installed cvxpy solver name; Clarabel by default (with the tight
-        tolerances :data:`CLARABEL_TIGHT` unless ``solver_options`` are given).
+        tolerances :data:`~wasserstein_est.programs.linear_map.CLARABEL_TIGHT` unless ``solver_options`` are given).
     rebuild : bool
         Build a fresh problem instead of re-using the cached, compiled one.
 
@@ -278,7 +278,7 @@ def solve_kalman_w2(
     optimum has :math:`G = I - HC`, which cancels the prior-estimate term
     whatever its mean; when that term's covariance is positive definite the
     minimizer is unique, and when the mean swamps it
-    (:math:`\|\bar x\|^2 > 10^8 \|\Sigma\|`, :data:`MEAN_SWAMP_RATIO`) the program is
+    (:math:`\|\bar x\|^2 > 10^8 \|\Sigma\|`, :data:`~wasserstein_est.programs.linear_map.MEAN_SWAMP_RATIO`) the program is
     solved about the origin :math:`\bar x = 0` (a prior mean of 1e200 would
     otherwise overflow :math:`\bar x \bar x^T`).  The reported objective is the same.
 
@@ -389,7 +389,7 @@ def solve_gsf_bound(
     eqs. (Hi), (Gi); the result compares with them.  A nonlinear sensor is
     linearized per component first (``linearization``), so that component
     :math:`i` uses its own :math:`C_i` and :math:`R_i` (sigma points set by
-    ``unscented_params``, as in :func:`~wasserstein_est.updates.gsf.gsf_update`).
+    ``unscented_params``, as in :func:`~wasserstein_est.gsf_update`).
 
     Like :func:`solve_kalman_w2`, the program is solved on data divided by a
     power of two of its size (objective multiplied back), and about the
@@ -402,7 +402,7 @@ def solve_gsf_bound(
         M components of dimension n.
     meas : LinearMeasurement or NonlinearMeasurement
     linearization : {"unscented", "first-order"}
-        For a nonlinear sensor (see :func:`~wasserstein_est.models.nonlinear.linearize`).
+        For a nonlinear sensor (see :func:`~wasserstein_est.linearize`).
     unscented_params : dict, optional
         Sigma-point parameters ``alpha``, ``beta``, ``kappa``.
     solver : str

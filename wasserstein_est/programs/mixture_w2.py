@@ -10,7 +10,7 @@ squared Bures-Wasserstein distances as costs:
     \quad \text{s.t.} \quad \sum_k \pi_{ik} = \lambda^a_i,\; \sum_i \pi_{ik} = \lambda^b_k.
 
 :math:`MW_2` is a metric on mixtures, zero for identical mixtures, equal to
-:func:`~wasserstein_est.objectives.wasserstein.w2_gaussian` for single Gaussians, and an
+:func:`~wasserstein_est.w2_gaussian` for single Gaussians, and an
 upper bound of the true :math:`W_2` (every component coupling is a coupling).
 
 Two solvers of the transport LP (Delon and Desolneux 2020, their equation 4.3):
@@ -21,7 +21,7 @@ Two solvers of the transport LP (Delon and Desolneux 2020, their equation 4.3):
 - ``method="lp"``: the formulation as a DPP cvxpy program (costs and
   marginals as parameters), built once per shape and solved by Clarabel.
   Its compiled form grows as :math:`(M_a M_b)^2`, so it is refused above
-  :data:`LP_MAX_PAIRS` component pairs.
+  :data:`~wasserstein_est.programs.mixture_w2.LP_MAX_PAIRS` component pairs.
 
 The costs are computed on data scaled by one power of two
 (:func:`~wasserstein_est.objectives.wasserstein.bures_w2_scaled`) and the LP is solved
@@ -78,7 +78,7 @@ def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, method: str = "emd", s
     method : {"emd", "lp"}
         ``"emd"`` (default): POT's network simplex, O(M_a M_b) memory, about
         O((M_a + M_b) M_a M_b log) time; 1000 x 1000 components take seconds.
-        ``"lp"``: the cvxpy transport LP, for at most :data:`LP_MAX_PAIRS` pairs.
+        ``"lp"``: the cvxpy transport LP, for at most :data:`~wasserstein_est.programs.mixture_w2.LP_MAX_PAIRS` pairs.
     solver : str
         cvxpy solver for ``method="lp"`` (Clarabel by default).
     return_plan : bool
@@ -96,7 +96,7 @@ def w2_mixture(a: GaussianMixture, b: GaussianMixture, *, method: str = "emd", s
     ------
     ValueError
         If the arguments are not mixtures of the same dimension, ``method`` is
-        unknown, or ``method="lp"`` exceeds :data:`LP_MAX_PAIRS`.
+        unknown, or ``method="lp"`` exceeds :data:`~wasserstein_est.programs.mixture_w2.LP_MAX_PAIRS`.
     SolverFailedError
         If the LP solver does not return an optimal solution (for Clarabel:
         neither at tolerances 1e-11 nor at its defaults).

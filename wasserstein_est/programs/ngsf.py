@@ -60,10 +60,10 @@ METHODS = ("ipopt", "sqpmethod", "slsqp")
 #: less than 1e-300 per component.
 _KL_FLOOR = 1e-300
 
-#: Largest |sum(lambda) - 1| accepted from a solver before the result counts as failed.
+#: Largest ``|sum(lambda) - 1|`` accepted from a solver before the result counts as failed.
 WEIGHT_SUM_TOL = 1e-6
 
-#: Size limits per method (measured on the 2-core machine; beyond them :func:`ngsf_update`
+#: Size limits per method (measured on the 2-core machine; beyond them :func:`~wasserstein_est.ngsf_update`
 #: refuses rather than run for minutes).  N = M (nm + 1) variables.  ``"ipopt"``: the exact
 #: Hessian has M dense blocks of (nm + 1)^2 entries; M (nm + 1)^2 <= 1e5 and N <= 3000
 #: (M = 1000 at n = 2, m = 1: ~3 s; M = 5 at n = m = 10: ~1.5 s; n = m = 20, M = 2: 7 s,
@@ -78,12 +78,12 @@ SIZE_LIMITS = {
 
 
 def problem_size(M: int, n: int, m: int) -> dict:
-    """The size measures :data:`SIZE_LIMITS` bounds: the variables M (nm+1) and the Hessian's M (nm+1)^2."""
+    """The size measures :data:`~wasserstein_est.programs.ngsf.SIZE_LIMITS` bounds: the variables M (nm+1) and the Hessian's M (nm+1)^2."""
     return {"M (n m + 1) variables": M * (n * m + 1), "M (n m + 1)^2": M * (n * m + 1) ** 2}
 
 
 def check_problem_size(M: int, n: int, m: int, method: str) -> None:
-    """Raise ValueError when (M, n, m) exceeds :data:`SIZE_LIMITS` for ``method``."""
+    """Raise ValueError when (M, n, m) exceeds :data:`~wasserstein_est.programs.ngsf.SIZE_LIMITS` for ``method``."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     sizes = problem_size(M, n, m)
@@ -110,7 +110,7 @@ class NGSFResult:
     fallback: bool  #: True when the GSF posterior was returned because the solver failed
     method: str
     solve_time: float  #: seconds in the solver call
-    weight_sum_error: float  #: |sum(lambda) - 1| as the solver returned it, before normalization
+    weight_sum_error: float  #: ``|sum(lambda) - 1|`` as the solver returned it, before normalization
 
 
 def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas, linearization: str = "unscented",
@@ -126,7 +126,7 @@ def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas, linearization: s
     prior_mixture : GaussianMixture
     meas : LinearMeasurement or NonlinearMeasurement
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf_update`.
 
     Returns
     -------
@@ -342,7 +342,7 @@ def ngsf_update(
         ``rho = 0`` fixes the weights at the GSF's (and the gains then
         converge to the Kalman gains: the GSF).
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf_update`.
     method : {"ipopt", "sqpmethod", "slsqp"}
     max_iter : int
         Iteration limit, a positive integer.
@@ -357,7 +357,7 @@ def ngsf_update(
     -------
     NGSFResult
         If the solver fails (or returns weights off the simplex by more
-        than :data:`WEIGHT_SUM_TOL`), ``fallback`` is True, the posterior is
+        than :data:`~wasserstein_est.programs.ngsf.WEIGHT_SUM_TOL`), ``fallback`` is True, the posterior is
         the GSF posterior, the status is recorded and an
         :class:`NGSFFallbackWarning` is issued; this function does not raise
         on solver failure and never returns NaN.
@@ -365,9 +365,9 @@ def ngsf_update(
     Raises
     ------
     ValueError
-        On malformed input, a ``solver`` that is not an :class:`NGSFSolver`,
+        On malformed input, a ``solver`` that is not an :class:`~wasserstein_est.programs.ngsf.NGSFSolver`,
         invalid ``max_iter`` / ``tol``, or a problem beyond
-        :data:`SIZE_LIMITS` for ``method`` (Ipopt: M (nm+1)^2 <= 1e5 and
+        :data:`~wasserstein_est.programs.ngsf.SIZE_LIMITS` for ``method`` (Ipopt: M (nm+1)^2 <= 1e5 and
         M (nm+1) <= 3000, e.g. M = 1000 components of a 2-state,
         1-measurement model in about 3 s per update; sqpmethod: M (nm+1) <= 500;
         slsqp: M (nm+1) <= 250).

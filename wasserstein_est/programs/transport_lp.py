@@ -6,7 +6,7 @@ r"""The discrete optimal-transport linear program as a DPP cvxpy program (Clarab
     \quad \text{s.t.} \quad \pi \mathbf 1 = w^a, \quad \pi^T \mathbf 1 = w^b .
 
 Built once per shape (costs and marginals are parameters) and solved with tight
-Clarabel tolerances; used by :func:`~wasserstein_est.programs.mixture_w2.w2_mixture`
+Clarabel tolerances; used by :func:`~wasserstein_est.w2_mixture`
 (``method="lp"``, components as atoms) and by the ETPF (``method="cvxpy"``, members as
 atoms), where POT's network simplex is the default solver of the same problem.
 """
@@ -89,7 +89,7 @@ def solve_coupling_lp(w: np.ndarray, M: np.ndarray, solver: str = "CLARABEL") ->
     Raises
     ------
     ValueError
-        Above :data:`LP_MAX_PAIRS` pairs (N > 50).
+        Above :data:`~wasserstein_est.programs.transport_lp.LP_MAX_PAIRS` pairs (N > 50).
     SolverFailedError
         When the solver does not reach an optimal status.
     """

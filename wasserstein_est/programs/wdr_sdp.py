@@ -192,7 +192,7 @@ def solve_wdr_sdp(mu, Sigma, n: int, rho: float, *, solver: str = DEFAULT_SOLVER
         W2 radius, ``>= 0``.
     solver : str
         Any installed cvxpy solver that handles PSD cones ("CLARABEL", "SCS",
-        "CVXOPT", ...).  Clarabel gets :data:`CLARABEL_TIGHT` unless
+        "CVXOPT", ...).  Clarabel gets :data:`~wasserstein_est.programs.wdr_sdp.CLARABEL_TIGHT` unless
         ``solver_options`` are given; other solvers get their defaults.
     **solver_options
         Passed to the solver (e.g. ``eps_abs=1e-6`` for SCS).
@@ -207,7 +207,7 @@ def solve_wdr_sdp(mu, Sigma, n: int, rho: float, *, solver: str = DEFAULT_SOLVER
     Raises
     ------
     ValueError
-        On bad inputs (as :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe`)
+        On bad inputs (as :func:`~wasserstein_est.wdr_frank_wolfe`)
         or a solver that is not installed.
     SolverFailedError
         If the solver errors or returns a status other than optimal.

@@ -9,7 +9,7 @@ booleans, names that are not plain identifiers.
 
 The suite ships inside the installed package as ``wasserstein_est.problem_suite``
 (the repository's top-level ``problems/`` folder, mapped as package data), so
-:func:`load_suite` finds it from any working directory; :func:`installed_suite`
+:func:`load_suite` finds it from any working directory; :func:`~wasserstein_est.suite.problems.installed_suite`
 says where it is.
 """
 
@@ -342,7 +342,7 @@ def load_suite(directory=None, names=None) -> list[Problem]:
     Parameters
     ----------
     directory : path-like, optional
-        A folder of problem files; default :func:`installed_suite`, whatever
+        A folder of problem files; default :func:`~wasserstein_est.suite.problems.installed_suite`, whatever
         the working directory.
     names : sequence of str, optional
         Keep only these problems, in this order.

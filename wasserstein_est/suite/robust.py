@@ -4,7 +4,7 @@ Schema ``wasserstein_est.robust_problem/1`` (see ``problems/robust/README.md``):
 ``description``, ``mu`` (d,), ``Sigma`` (d, d), ``n``, ``rho`` and ``reference`` with
 ``objective_lower <= f* <= objective_upper`` (the optimal worst-case MSE, bracketed by Frank-Wolfe's
 duality-gap certificate) and ``method``.  :func:`load_robust_problem` validates a file completely and
-raises :class:`~wasserstein_est.errors.ProblemFileError` naming the file and the field.
+raises :class:`~wasserstein_est.ProblemFileError` naming the file and the field.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
 #: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
-#: distance) from every component is updated by :func:`gsf_step`, whose relative Mahalanobis distances
+#: distance) from every component is updated by :func:`~wasserstein_est.gsf_step`, whose relative Mahalanobis distances
 #: keep the weights accurate there (the batched paths use plain distances, exact only nearer).
 FAR_SIGMA = 1e3
 
@@ -199,7 +199,7 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
     ``Y`` may also be stacked columns (T, m, 1), or (T,) for a 1-D sensor.
     Gains and covariances are computed once and the T updates are vectorized;
     returns a list of T posterior mixtures (their covariance arrays are shared).
-    A measurement farther than :data:`FAR_SIGMA` standard deviations from every
+    A measurement farther than :data:`~wasserstein_est.updates.gsf.FAR_SIGMA` standard deviations from every
     component is updated by :func:`gsf_update` instead, whose relative
     Mahalanobis distances keep the weights accurate there (or raise where
     float64 cannot give them).

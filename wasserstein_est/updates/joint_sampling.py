@@ -10,7 +10,7 @@ with :math:`n_0 \sim \mathcal N(0, R)` the sensor's own noise (``R = 0`` is
 allowed) and :math:`n_1` an optional Gaussian-mixture noise
 :math:`\sum_k \pi_k \mathcal N(m_k, R_k)`, represented as in
 :mod:`~wasserstein_est.updates.mixture_noise` (a :class:`GaussianMixture` of dimension m).
-:func:`sample_joint` draws from it; :class:`GSFLogits` evaluates the
+:func:`sample_joint` draws from it; :class:`~wasserstein_est.updates.joint_sampling.GSFLogits` evaluates the
 Gaussian Sum Filter's unnormalized log weights
 :math:`\log\lambda_i^- + \log p_i(y)` at a batch of measurements, with
 :math:`p_i(y) = \sum_k \pi_k \mathcal N(y;\ C_i x_i + b_i + m_k,\ C_i P_i C_i^T + R_i + R_k)`
@@ -209,7 +209,7 @@ class GSFMap:
     :math:`P_i^+ = (I - H_i C_i) P_i (I - H_i C_i)^T + H_i (R_i + \bar R) H_i^T`
     the posterior covariance (Joseph form), with :math:`(\bar m, \bar R)` the
     moments of the optional mixture noise (zero without it).  The weights
-    :math:`\lambda_i(y)` are :class:`GSFLogits` (the exact mixture likelihood of
+    :math:`\lambda_i(y)` are :class:`~wasserstein_est.updates.joint_sampling.GSFLogits` (the exact mixture likelihood of
     the noise).  It is the shrinkage target and the fallback of the fitted W2 maps.
     """
 

@@ -688,7 +688,7 @@ class DiffuseBelief:
         return symmetric_part(self.kappa * (self.A @ self.A.T) + self.Ps)
 
     def gaussian(self) -> Gaussian:
-        """The belief as a :class:`~wasserstein_est.types.gaussian.Gaussian`."""
+        """The belief as a :class:`~wasserstein_est.Gaussian`."""
         return Gaussian._trusted(self.mean.copy(), self.cov())
 
 
@@ -812,7 +812,7 @@ DIFFUSE_RATIO = 1e4
 
 
 def diffuse_start(belief: Gaussian, meas) -> bool:
-    """Whether a Kalman run starts ``belief`` in the two-part form of :class:`DiffuseBelief` (:data:`DIFFUSE_RATIO`)."""
+    """Whether a Kalman run starts ``belief`` in the two-part form of :class:`DiffuseBelief` (:data:`~wasserstein_est.updates.kalman.DIFFUSE_RATIO`)."""
     if type(meas) is not LinearMeasurement or meas.dim_state != belief.dim:
         return False
     try:

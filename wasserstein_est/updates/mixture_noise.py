@@ -10,7 +10,7 @@ gives an exact :math:`M K`-component posterior for a linear sensor: component
 .. math:: \lambda_{ik}^+ \propto \lambda_i \pi_k\, \mathcal N(y;\ C x_i + m_k,\ C P_i C^T + R + R_k).
 
 A nonlinear sensor is linearized per prior component first.  The count is
-then capped by :func:`~wasserstein_est.updates.reduction.reduce_mixture`, whose cost
+then capped by :func:`~wasserstein_est.reduce_mixture`, whose cost
 in mixture-W2 is reported.
 """
 
@@ -65,7 +65,7 @@ def mixture_noise_update(
     prune_below : float
         Weight below which components are dropped before merging.
     linearization, unscented_params
-        For a nonlinear sensor, as in :func:`~wasserstein_est.updates.gsf.gsf_update`.
+        For a nonlinear sensor, as in :func:`~wasserstein_est.gsf_update`.
 
     Returns
     -------

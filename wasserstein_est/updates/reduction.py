@@ -13,7 +13,7 @@ costs at most (Runnalls 2007, an upper bound on the KL divergence it causes)
 
 the cheapest pair is merged until at most ``max_components`` remain.  The
 reduction's cost is reported as the mixture-Wasserstein distance between the
-mixture before and after (:func:`~wasserstein_est.programs.mixture_w2.w2_mixture`).
+mixture before and after (:func:`~wasserstein_est.w2_mixture`).
 
 References
 ----------

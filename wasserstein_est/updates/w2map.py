@@ -52,17 +52,17 @@ predicted measurements :math:`\hat y_i`:
 with :math:`u(d) = [1, d]` (``degree=1``) or :math:`[1, d, d_k d_l]`
 (``degree=2``, a quadratic-in-y correction per component).  A component the
 data barely see keeps the GSF's gain; :math:`\rho = \infty` is the GSF map.
-``ridge="cv"`` (default) chooses :math:`\rho` from :data:`RIDGES` by
+``ridge="cv"`` (default) chooses :math:`\rho` from :data:`~wasserstein_est.updates.w2map.RIDGES` by
 :data:`N_FOLDS`-fold cross-validation; the cross-validated MSE at the chosen
 :math:`\rho` is reported as ``generalization_mse`` (out-of-fold predictions,
 each fold's own support and fallback).
 
-Sample size (``n_samples=None``): start at :func:`default_n_samples` and grow
+Sample size (``n_samples=None``): start at :func:`~wasserstein_est.updates.w2map.default_n_samples` and grow
 (a learning curve) while the estimated sampling excess, the cross-validated
 optimism :math:`(\mathrm{MSE}_\mathrm{cv} - \mathrm{MSE}_\mathrm{train})/(1 + K/(K-1))`
 (for least squares with :math:`p` coefficients the training MSE is low by
 :math:`p/N` and a fold fit high by :math:`p/(N(K-1)/K)` of the noise), exceeds
-:data:`EXCESS_TOL` of the cross-validated MSE, up to :data:`MAX_GROWTH` times
+:data:`EXCESS_TOL` of the cross-validated MSE, up to :data:`~wasserstein_est.updates.w2map.MAX_GROWTH` times
 the default.  Least squares over-fits by :math:`\approx p/N`; the default
 ``N = 200 p`` keeps that at 0.5 %, ten times below the GSF-to-Bayes gaps this
 estimator is built to close (7.5 % on the cubic Duffing case).
@@ -93,7 +93,7 @@ transports draws by
 .. math:: x_j^+ = T(y^*) + L(y^*)\,\mathrm{clip}\big(L(y_j)^{-1} r_j\big),
     \qquad L L^T = \Sigma,
 
-with the whitened residual's norm clipped at :func:`clip_norm` (the
+with the whitened residual's norm clipped at :func:`~wasserstein_est.updates.w2map.clip_norm` (the
 :math:`1 - 10^{-4}` quantile of a :math:`\chi_n` variable); the transported
 draws are the posterior's particles (no mixture is refitted to them).
 """
@@ -125,13 +125,13 @@ RIDGES = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, np.inf)
 N_FOLDS = 5
 #: The learning curve stops when the estimated sampling excess is below this fraction of the MSE.
 EXCESS_TOL = 0.01
-#: The learning curve's cap: at most this many times :func:`default_n_samples`.
+#: The learning curve's cap: at most this many times :func:`~wasserstein_est.updates.w2map.default_n_samples`.
 MAX_GROWTH = 8
 #: Default eigenvalue floor of the conditional covariance relative to the GSF's posterior covariance.
 COV_FLOOR = 1e-3
 #: Fewest neighbours of the local residual covariance (k = max(MIN_NEIGHBOURS, ceil(sqrt(N)))).
 MIN_NEIGHBOURS = 30
-#: Tail probability of the whitened-residual clip (see :func:`clip_norm`).
+#: Tail probability of the whitened-residual clip (see :func:`~wasserstein_est.updates.w2map.clip_norm`).
 CLIP_TAIL = 1e-4
 
 
@@ -234,7 +234,7 @@ class W2Map:
     """
 
     map_class: str  #: "gsf", "affine" or "joint"
-    coef: np.ndarray  #: Theta_i in scaled coordinates, (K, |u|, n)
+    coef: np.ndarray  #: Theta_i in scaled coordinates, ``(K, |u|, n)``
     centres: np.ndarray  #: scaled centres c_i of the features, (K, m) (zero for "joint")
     degree: int  #: 1 or 2, the degree of u
     scaling: _Scaling = field(repr=False)  #: the fit's coordinates
@@ -544,7 +544,7 @@ def fit_w2_map(
     .. math:: \min_{T \in \mathcal T} \frac{1}{N_\text{train}} \sum_j \|x_j - T(y_j)\|^2
         + \rho\,\|\Theta - \Theta_\mathrm{GSF}\|_F^2,
 
-    with :math:`(x_j, y_j)` joint draws (:func:`~wasserstein_est.updates.joint_sampling.sample_joint`)
+    with :math:`(x_j, y_j)` joint draws (:func:`~wasserstein_est.sample_joint`)
     and :math:`\Theta` the coefficients in scaled coordinates (module docstring:
     the ridge and N from the data, the GSF fallback outside the support, the
     conditional covariance map).
@@ -558,10 +558,10 @@ def fit_w2_map(
         See the module docstring.
     n_samples : int, optional
         Joint draws N (training plus held out); default: the learning curve
-        from :func:`default_n_samples` up to :data:`MAX_GROWTH` times it.
+        from :func:`~wasserstein_est.updates.w2map.default_n_samples` up to :data:`~wasserstein_est.updates.w2map.MAX_GROWTH` times it.
     ridge : "cv" or float
         :math:`\rho \ge 0`, the pull toward the GSF map (``inf``: the GSF map);
-        ``"cv"`` (default) picks it from :data:`RIDGES` by K-fold cross-validation.
+        ``"cv"`` (default) picks it from :data:`~wasserstein_est.updates.w2map.RIDGES` by K-fold cross-validation.
         For "joint", the Ipopt phase penalizes :math:`\rho\|\Theta\|^2` (0 under "cv").
     degree : {1, 2}
         Degree of the per-component features in :math:`y - \hat y_i` ("gsf", "affine").
@@ -746,7 +746,7 @@ class W2MapResult:
     log_likelihood: float | None  #: Monte Carlo log p(y*) = log mean_j p(y* | x_j); None if the noise is singular
     gsf_fallback: bool  #: y* is outside the training support: the estimate is the GSF update's
     n_particle_fallbacks: int  #: transported draws whose y_j was outside the support (GSF residuals)
-    n_clipped: int  #: transported draws whose whitened residual was clipped at :func:`clip_norm`
+    n_clipped: int  #: transported draws whose whitened residual was clipped at :func:`~wasserstein_est.updates.w2map.clip_norm`
 
     @property
     def fallback(self) -> bool:
@@ -833,7 +833,7 @@ def w2map_update(
     particles : ndarray (N, n), optional
         Prior draws to transport instead of the fitting draws.
     clip : float, optional
-        Norm of the whitened-residual clip; default :func:`clip_norm` (n).
+        Norm of the whitened-residual clip; default :func:`~wasserstein_est.updates.w2map.clip_norm` (n).
 
     Returns
     -------

@@ -11,7 +11,7 @@ most on the circle of radius 2) and below 1e-6 up to :math:`\|x\| \approx 6`
 deviation 0.32); halving the step divides it by ~16.
 
 Its flow map over one sample interval is the
-:class:`~wasserstein_est.models.dynamics.NonlinearDynamics` instance
+:class:`~wasserstein_est.NonlinearDynamics` instance
 :func:`duffing_dynamics` (no process noise): the same RK4 recursion is traced
 by CasADi (the automatic Jacobian of the first-order prediction) and runs in
 NumPy over clouds and sigma points.

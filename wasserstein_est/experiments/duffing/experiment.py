@@ -32,7 +32,7 @@ filter with that many particles is run as the reference posterior, fitted by a
 ``components``-mixture at every step; each filter's belief (its posterior
 mixture; the PF's cloud fitted the same way; the UKF's Gaussian) is compared
 with it by the mixture-Wasserstein distance
-(:func:`~wasserstein_est.programs.mixture_w2.w2_mixture`), recorded as ``w2_to_reference``.
+(:func:`~wasserstein_est.w2_mixture`), recorded as ``w2_to_reference``.
 The numbers are therefore the same whatever the worker count, the engine,
 or which subset of filters is run.
 """

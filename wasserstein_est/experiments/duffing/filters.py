@@ -4,7 +4,7 @@ Each filter keeps its own belief and, per sample interval, propagates it
 through the Duffing dynamics and updates it with the measurement:
 
 - ``gsf``, ``ngsf``, ``ngsf_tr``: the paper's procedure.  The Monte Carlo
-  prediction (:func:`~wasserstein_est.filtering.prediction.predict_monte_carlo`: sample
+  prediction (:func:`~wasserstein_est.predict_monte_carlo`: sample
   the belief, propagate the cloud, fit a Gaussian mixture with scikit-learn),
   then the mixture update (GSF, nGSF, or nGSF with the trust region
   ``KL <= rho``).
@@ -12,14 +12,14 @@ through the Duffing dynamics and updates it with the measurement:
   Gaussian kernel jitter of Silverman bandwidth scaled by the weighted
   covariance: the dynamics have no process noise, so plain resampling would
   collapse the cloud).
-- ``ukf``: an unscented Kalman filter (:func:`~wasserstein_est.filtering.prediction.predict`
+- ``ukf``: an unscented Kalman filter (:func:`~wasserstein_est.predict`
   with ``method="unscented"``); for a linear sensor its update is the Kalman update.
 
 The dynamics are :func:`~.dynamics.duffing_dynamics`, a
-:class:`~wasserstein_est.models.dynamics.NonlinearDynamics`; the updates are the
-entries of :data:`~wasserstein_est.filtering.loop.UPDATES`.
+:class:`~wasserstein_est.NonlinearDynamics`; the updates are the
+entries of :data:`~wasserstein_est.UPDATES`.
 - ``w2map``, ``enkf``, ``w2map_joint``: particle filters whose update is the
-  W2-to-Dirac map (:func:`~wasserstein_est.updates.w2map.w2map_update`) of class
+  W2-to-Dirac map (:func:`~wasserstein_est.w2map_update`) of class
   ``"gsf"`` (degree 2: quadratic in y per component), ``"affine"`` (the
   ensemble Kalman analysis with a y-dependent spread) and ``"joint"`` (weights
   fitted too, CasADi/Ipopt).  The cloud is propagated through the flow, a
@@ -31,7 +31,7 @@ entries of :data:`~wasserstein_est.filtering.loop.UPDATES`.
   with kernel :math:`h^2\Sigma(y^*)`.  Under mixture noise they assume
   Gaussian noise with the moment-matched covariance, like the GSF.
 - ``gsf_mix``: the GSF with the measurement noise modelled as a Gaussian
-  mixture (:func:`~wasserstein_est.updates.mixture_noise.mixture_noise_update`),
+  mixture (:func:`~wasserstein_est.mixture_noise_update`),
   reduced back to ``components`` after each update.
 
 Under mixture noise the particle filter uses the exact mixture likelihood;
@@ -62,7 +62,7 @@ from ...updates.w2map import w2map_update
 from .dynamics import duffing_dynamics
 
 FILTER_NAMES = ("gsf", "ngsf", "ngsf_tr", "pf", "ukf", "gsf_mix", "w2map", "enkf", "w2map_joint")
-#: The options of :func:`~wasserstein_est.updates.w2map.w2map_update` behind each W2-map filter.
+#: The options of :func:`~wasserstein_est.w2map_update` behind each W2-map filter.
 W2MAP_CLASSES = {"w2map": {"map_class": "gsf", "degree": 2}, "enkf": {"map_class": "affine", "degree": 1},
                  "w2map_joint": {"map_class": "joint", "degree": 1}}
 
@@ -107,10 +107,10 @@ def _ngsf_extras(r) -> dict:
 class MixtureCloudFilter:
     """The paper's loop: Monte Carlo prediction (sample, propagate, fit a mixture), then a mixture update.
 
-    The prediction is :func:`~wasserstein_est.filtering.prediction.predict_monte_carlo` through
-    :func:`~.dynamics.duffing_dynamics`, the update one of :data:`~wasserstein_est.filtering.loop.UPDATES`
+    The prediction is :func:`~wasserstein_est.predict_monte_carlo` through
+    :func:`~.dynamics.duffing_dynamics`, the update one of :data:`~wasserstein_est.UPDATES`
     (or the mixture-noise update for ``gsf_mix``): the same two calls as
-    :func:`~wasserstein_est.filtering.loop.run_filter` with ``predict_method="monte-carlo"``.
+    :func:`~wasserstein_est.run_filter` with ``predict_method="monte-carlo"``.
     """
 
     def __init__(self, name, meas, dt, rk4_step, n_particles, n_components, rho=None, linearization="unscented",
@@ -159,7 +159,7 @@ class W2MapParticleFilter:
     r"""A cloud carried through the flow and moved to each measurement by the fitted W2 map (module docstring).
 
     Per step: propagate the cloud, fit a ``components``-mixture to it (the map's
-    prior), then :func:`~wasserstein_est.updates.w2map.w2map_update` with the cloud as
+    prior), then :func:`~wasserstein_est.w2map_update` with the cloud as
     ``particles``; the transported cloud is the next step's.  The reported mean
     is :math:`T(y^*)`, the covariance :math:`\Sigma(y^*)`.
     """
@@ -250,7 +250,7 @@ class RegularizedParticleFilter:
 class UnscentedKalmanFilter:
     """UKF: unscented prediction through the Duffing flow; Kalman update, or for a nonlinear
     sensor the unscented (statistical-linearization) update, which is the UKF's.  The same two
-    calls as :func:`~wasserstein_est.filtering.loop.run_filter` with ``update="kalman"`` and
+    calls as :func:`~wasserstein_est.run_filter` with ``update="kalman"`` and
     ``predict_method="unscented"``."""
 
     name = "ukf"

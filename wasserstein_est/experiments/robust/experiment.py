@@ -17,7 +17,7 @@ the system of Sayed (2001),
 from :math:`\mathcal N(0, I)`:
 
 - ``kf``: the Kalman filter (the WKF with :math:`\rho = 0`);
-- ``wkf``: the Wasserstein filter, :func:`~wasserstein_est.updates.robust.update.wdr_update`
+- ``wkf``: the Wasserstein filter, :func:`~wasserstein_est.wdr_update`
   after the nominal prediction, for each :math:`\rho` of the grid;
 - ``kl``: the KL-robust filter (``rkalman.m``, :math:`\tau = 0`) for each
   tolerance :math:`c` of the grid.  As in the authors' script it is run as

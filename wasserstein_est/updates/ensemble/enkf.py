@@ -20,7 +20,7 @@ centred draw of the noise.  Both are followed by inflation
 :math:`\bar x + \gamma (x_j - \bar x)` and, optionally, a random mean-preserving rotation
 of the anomalies.  The LETKF does the square-root analysis for each state variable
 :math:`l` with the observations tapered by :math:`\rho_{lk}`
-(:class:`~wasserstein_est.updates.ensemble.localization.Localization`): :math:`Y` and
+(:class:`~wasserstein_est.Localization`): :math:`Y` and
 :math:`\delta` scaled by :math:`\sqrt{\rho_{l\cdot}}`.
 """
 

@@ -43,9 +43,9 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float = 0.5, inflatio
     alpha : float in [0, 1], default 0.5
         The ETPF's share of the likelihood.
     inflation, rotate
-        Of the ETKF stage (:func:`~wasserstein_est.updates.ensemble.enkf.enkf_update`).
+        Of the ETKF stage (:func:`~wasserstein_est.enkf_update`).
     method, epsilon, rejuvenation, second_order
-        Of the ETPF stage (:func:`~wasserstein_est.updates.ensemble.etpf.etpf_update`).
+        Of the ETPF stage (:func:`~wasserstein_est.etpf_update`).
     localization : Localization, optional
         Localizes both stages (localized ETPF and LETKF).
     rng : int, Generator or None

@@ -355,7 +355,7 @@ def wdr_frank_wolfe(
         estimator of :math:`\mathcal N(\mu, \Sigma)` with zero iterations.
     tol : float, default 1e-12
         Relative duality gap :math:`\langle D, L - S\rangle / f(S)` at which to
-        stop.  See :data:`DEFAULT_TOL` for why it is this small.
+        stop.  See :data:`~wasserstein_est.updates.robust.frank_wolfe.DEFAULT_TOL` for why it is this small.
     max_iter : int, default 10000
         Frank-Wolfe steps at most; when reached, ``status`` is ``"max_iter"``
         (the result is still feasible and its certificate ``gap`` valid).

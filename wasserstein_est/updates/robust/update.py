@@ -108,8 +108,8 @@ def wdr_update(
     rho : float
         W2 radius of the ambiguity set around the nominal joint of (x, y).
     method : {"frank-wolfe", "sdp"}
-        :func:`~wasserstein_est.updates.robust.frank_wolfe.wdr_frank_wolfe` (NumPy) or
-        :func:`~wasserstein_est.programs.wdr_sdp.solve_wdr_sdp` (cvxpy).
+        :func:`~wasserstein_est.wdr_frank_wolfe` (NumPy) or
+        :func:`~wasserstein_est.solve_wdr_sdp` (cvxpy).
     tol, max_iter, step
         Frank-Wolfe options.
     solver : str
