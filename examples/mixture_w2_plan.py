@@ -76,7 +76,7 @@ ax.legend(loc="lower right", fontsize=8)
 fig.tight_layout()
 
 # %%
-# The check: the same LP by scipy (HiGHS), with the Bures costs from ``bures_w2_squared``
+# The check: the same LP by scipy (HiGHS), with the Bures costs from :func:`~wasserstein_est.bures_w2_squared`
 cost = we.bures_w2_squared(a.means[:, None], a.covs[:, None], b.means[None], b.covs[None])
 Ma, Mb = cost.shape
 A_eq = np.vstack([np.kron(np.eye(Ma), np.ones(Mb)), np.kron(np.ones(Ma), np.eye(Mb))])

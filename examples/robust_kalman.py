@@ -39,11 +39,13 @@ summary = ex.summarize(records)
 
 
 def aligned(markdown: str) -> str:
-    """The report's Markdown table as plain columns (the gallery shows printed text as it is)."""
-    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in markdown.splitlines()
-            if not set(line) <= set("|-: ")]
-    widths = [max(len(row[j]) for row in rows) for j in range(len(rows[0]))]
-    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)
+    """The report's Markdown table as plain columns (the gallery prints text as is)."""
+    lines = [line for line in markdown.splitlines() if set(line) - set("|-: ")]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    widths = [max(len(c) for c in column) for column in zip(*rows)]
+    return "\n".join(
+        "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows
+    )
 
 
 print(aligned(ex.report_table(summary)))
@@ -52,7 +54,7 @@ s = summary["large_tv"]
 # %%
 # An independent check of the Kalman filter
 # -----------------------------------------
-# The experiment's KF is a hand-written loop; the library's ``run_filter`` (predict
+# The experiment's KF is a hand-written loop; the library's :func:`~wasserstein_est.run_filter` (predict
 # with the nominal dynamics, then the Kalman update) must give the same estimates, and
 # the Wasserstein filter with :math:`\rho = 0` must be the Kalman filter.
 xs, ys, _ = ex.simulate(np.random.default_rng(7), config.T, 0.99, True)

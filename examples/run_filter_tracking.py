@@ -58,7 +58,7 @@ print(
 # %%
 # The same recursion in FilterPy
 # ------------------------------
-# ``batch_filter`` predicts, then updates (``None``: predict only), as ``run_filter`` does.
+# ``batch_filter`` predicts, then updates (``None``: predict only), as :func:`~wasserstein_est.run_filter` does.
 kf = KalmanFilter(dim_x=4, dim_z=2)
 kf.F, kf.Q, kf.H, kf.R = F, Q, C, R
 kf.x, kf.P = belief0.mean[:, None].copy(), belief0.cov.copy()

@@ -79,7 +79,7 @@ def gsf_means(Y, linearization):
 # %%
 # Fit the maps
 # ------------
-# ``fit_w2_map`` draws N joint samples and solves the ridge regression of its class
+# :func:`~wasserstein_est.fit_w2_map` draws N joint samples and solves the ridge regression of its class
 # toward the GSF's own map, the ridge chosen by 5-fold cross-validation (whose MSE is
 # the reported generalization MSE).  The "gsf" class is :math:`T(y) = \sum_i
 # \lambda_i(y)\,(\mu_i + K_i (y - \hat y_i))` with the GSF's weights :math:`\lambda_i(y)`

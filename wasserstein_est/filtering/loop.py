@@ -246,7 +246,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         and ``predict_options={"rng": ...}`` for process noise.  Stacked
         trials (:mod:`wasserstein_est.filtering.trials`) run
         :func:`~wasserstein_est.run_filter_trials` and return its
-        ``TrialsRun``.
+        :class:`~wasserstein_est.TrialsRun`.
     dynamics : LinearDynamics, NonlinearDynamics, a sequence of T of them, or a callable k -> one
         Step k predicts with ``dynamics[k]`` (time-varying F and Q).  With
         ``update_first=True`` it moves the belief from step k to k + 1 (the
@@ -270,7 +270,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         Control inputs :math:`u_k` of linear dynamics with ``B`` (``None``
         rows: no input).
     predict_options : dict, optional
-        Further options of ``predict`` (``unscented_params``; for Monte Carlo
+        Further options of :func:`~wasserstein_est.predict` (``unscented_params``; for Monte Carlo
         ``n_samples``, ``n_components``, ``rng``, EM options).  ``rng`` is
         turned into one Generator for the whole run.
     **update_kwargs
@@ -280,7 +280,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     Returns
     -------
     FilterRun
-        (``TrialsRun`` for stacked trials.)
+        (:class:`~wasserstein_est.TrialsRun` for stacked trials.)
 
     Raises
     ------
@@ -304,7 +304,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`, Koopman and Durbin's
     univariate diffuse treatment with no :math:`1/\kappa` term dropped), so the
     filter equals the exact one at the finite prior (to ~1e-15 at
-    :math:`10^{16}`..:math:`10^{100}`; the plain recursion was off by 2 at 1e16).
+    :math:`10^{16}` to :math:`10^{100}`; the plain recursion was off by 2 at 1e16).
     Limit: a diffuse direction whose variance is below 1e-24 of the largest
     within a non-diagonal prior is taken for round-off.
 

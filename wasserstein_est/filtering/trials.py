@@ -467,7 +467,7 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
     ------
     ValueError
         On a wrong prior or sensor type, mismatched dimensions, a partly-NaN
-        or non-finite row of ``Y``, or any error of ``kalman_update`` for a
+        or non-finite row of ``Y``, or any error of :func:`~wasserstein_est.kalman_update` for a
         trial (prefixed ``trial b:``).
     """
     _check_models(prior, meas=meas, name="prior", check_meas=True)
@@ -517,7 +517,7 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
     ------
     ValueError
         On a wrong prior or sensor type, mismatched dimensions, a partly-NaN
-        or non-finite row of ``Y``, or any error of ``gsf_update`` for a
+        or non-finite row of ``Y``, or any error of :func:`~wasserstein_est.gsf_update` for a
         trial (prefixed ``trial b:``).
     """
     _check_models(prior, meas=meas, name="prior", check_meas=True)
@@ -569,7 +569,7 @@ def predict_trials(belief, dynamics: LinearDynamics):
     ValueError
         On a wrong belief or dynamics type or mismatched dimensions.
     FloatingPointError
-        If a predicted belief overflows float64 (as ``predict``).
+        If a predicted belief overflows float64 (as :func:`~wasserstein_est.predict`).
     """
     _check_models(belief, dynamics=dynamics, check_dynamics=True)
     if isinstance(belief, GaussianTrials):
