@@ -73,7 +73,8 @@ smartquotes_action = "qe"
 autosummary_generate = True
 # autosummary's one-line summary stops at the first ". " that is not an abbreviation it knows;
 # the docstrings cite the paper as "eq. (X)" / "eqs. (X), (Y)", which would cut "the paper's eq."
-autosummary.WELL_KNOWN_ABBREVIATIONS = (*autosummary.WELL_KNOWN_ABBREVIATIONS, " eq.", " eqs.", "Eq.", "Eqs.")
+autosummary.WELL_KNOWN_ABBREVIATIONS = (*autosummary.WELL_KNOWN_ABBREVIATIONS,
+                                        " eq.", " eqs.", "(eq.", "(eqs.", "Eq.", "Eqs.")
 autodoc_typehints = "none"  # numpydoc's Parameters sections carry the types
 autodoc_default_options = {"inherited-members": False}
 numpydoc_show_class_members = False
