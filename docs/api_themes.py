@@ -3,7 +3,7 @@
 ``wasserstein_est._LAZY`` says where a public name lives; this table says under which
 heading the reference lists it.  A new public name needs one line here (the docs
 build fails, naming the line to add, when a name of ``wasserstein_est.__all__`` is in
-no theme; ``tests/test_docs_api.py`` checks the same without building).  A new theme
+no theme; ``tests/test_docs.py`` checks the same without building).  A new theme
 is one entry of ``THEMES``; a theme with no names yet is left out of the site.
 """
 
