@@ -7,7 +7,7 @@ at every step, :math:`A_t = A + \\Delta_t` (Shafieezadeh-Abadeh et al., NeurIPS 
 Fig. 4, the "large time-varying" setting of Sayed's system).  The Wasserstein filter
 replaces the Kalman update by the minimax estimator over all Gaussians within W2
 distance :math:`\\rho` of the nominal joint distribution of state and measurement
-(:func:`~wasserstein_est.updates.robust.update.wdr_update`, Frank-Wolfe); the KL filter
+(:func:`~wasserstein_est.wdr_update`, Frank-Wolfe); the KL filter
 (Levy and Nikoukhah) inflates the predicted covariance to a KL ball of radius
 :math:`c`.  This story is a small version of the paper's experiment (T = 200 steps,
 12 trials instead of 1000 and 500), run with the functions of
@@ -36,13 +36,25 @@ n_trials = 12
 config = ex.RobustConfig(T=200, settings=("large_tv",), rhos=(0.1, 0.15, 0.2))
 records = ex.trials_block(config, range(n_trials))
 summary = ex.summarize(records)
-print(ex.report_table(summary))
+
+
+def aligned(markdown: str) -> str:
+    """The report's Markdown table as plain columns (the gallery prints text as is)."""
+    lines = [line for line in markdown.splitlines() if set(line) - set("|-: ")]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    widths = [max(len(c) for c in column) for column in zip(*rows)]
+    return "\n".join(
+        "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows
+    )
+
+
+print(aligned(ex.report_table(summary)))
 s = summary["large_tv"]
 
 # %%
 # An independent check of the Kalman filter
 # -----------------------------------------
-# The experiment's KF is a hand-written loop; the library's ``run_filter`` (predict
+# The experiment's KF is a hand-written loop; the library's :func:`~wasserstein_est.run_filter` (predict
 # with the nominal dynamics, then the Kalman update) must give the same estimates, and
 # the Wasserstein filter with :math:`\rho = 0` must be the Kalman filter.
 xs, ys, _ = ex.simulate(np.random.default_rng(7), config.T, 0.99, True)

@@ -2,7 +2,7 @@
 A whole filter: run_filter on a constant-velocity target, checked against FilterPy
 ==================================================================================
 
-:func:`~wasserstein_est.filtering.loop.run_filter` alternates the prediction through the
+:func:`~wasserstein_est.run_filter` alternates the prediction through the
 dynamics and a measurement update (here the Kalman update of Theorem 1) over a whole
 measurement record.  This story tracks a target moving in the plane with a
 constant-velocity model, position-only measurements and a gap of 15 steps without
@@ -58,7 +58,7 @@ print(
 # %%
 # The same recursion in FilterPy
 # ------------------------------
-# ``batch_filter`` predicts, then updates (``None``: predict only), as ``run_filter`` does.
+# ``batch_filter`` predicts, then updates (``None``: predict only), as :func:`~wasserstein_est.run_filter` does.
 kf = KalmanFilter(dim_x=4, dim_z=2)
 kf.F, kf.Q, kf.H, kf.R = F, Q, C, R
 kf.x, kf.P = belief0.mean[:, None].copy(), belief0.cov.copy()

@@ -26,7 +26,7 @@ raises its documented error, prefixed with ``trial b:``.  So the batched
 results equal the per-trial loop to round-off.
 
 A row of measurements that is all NaN is a missing measurement (prediction
-only) for that trial, as in :func:`~wasserstein_est.filtering.loop.run_filter`; the
+only) for that trial, as in :func:`~wasserstein_est.run_filter`; the
 update then runs on the measured trials only.
 
 Sharing.  The covariance part of the update (gains, innovation and posterior
@@ -124,7 +124,7 @@ class GaussianTrials(_Frozen):
         return self._means.shape[1]
 
     def trial(self, b: int) -> Gaussian:
-        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.Gaussian`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.Gaussian`."""
         return Gaussian._trusted(self._means[b], self._covs[b])
 
     def __repr__(self) -> str:
@@ -214,7 +214,7 @@ class MixtureTrials(_Frozen):
         return self._means.shape[2]
 
     def trial(self, b: int) -> GaussianMixture:
-        """Trial ``b`` as a :class:`~wasserstein_est.types.gaussian.GaussianMixture`."""
+        """Trial ``b`` as a :class:`~wasserstein_est.GaussianMixture`."""
         return GaussianMixture._trusted(self._weights[b], self._means[b], self._covs[b])
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -391,7 +391,7 @@ def _components(trials: np.ndarray, period: int) -> np.ndarray:
 
 def _linear_kernel(means, covs, meas, Y, part: CovariancePartBatch):
     """Batched Kalman update of K components (K, n), (K, n, n) with measurements (K, m), given the
-    covariance part (:func:`~wasserstein_est.kalman.covariance_part_batch`).
+    covariance part (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`).
 
     Returns post means, post covs, log-likelihoods (K,), squared Mahalanobis (K,), and a bool
     mask (K,) of the components the kernel handled (False: send to the per-trial function).
@@ -423,7 +423,7 @@ def _retry(b: int, fn):
 
 
 def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Kalman update (:func:`~wasserstein_est.updates.kalman.kalman_update`) of B trials at once.
+    r"""The Kalman update (:func:`~wasserstein_est.kalman_update`) of B trials at once.
 
     .. math:: x_b^+ = x_b + K_b(y_b - C x_b), \quad
               P_b^+ = (I - K_b C) P_b (I - K_b C)^T + K_b R K_b^T, \quad
@@ -448,7 +448,7 @@ def kalman_update_trials(prior: GaussianTrials, meas: LinearMeasurement, Y) -> T
     ------
     ValueError
         On a wrong prior or sensor type, mismatched dimensions, a partly-NaN
-        or non-finite row of ``Y``, or any error of ``kalman_update`` for a
+        or non-finite row of ``Y``, or any error of :func:`~wasserstein_est.kalman_update` for a
         trial (prefixed ``trial b:``).
     """
     _check_models(prior, meas=meas, name="prior", check_meas=True)
@@ -477,7 +477,7 @@ def _kalman_trials(means, covs, meas, Yv, measured, groups: _Groups | None = Non
 
 
 def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> TrialsStep:
-    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.updates.gsf.gsf_update`) of B trials at once.
+    r"""The Gaussian Sum Filter update (:func:`~wasserstein_est.gsf_update`) of B trials at once.
 
     Every component of every trial gets its Kalman update; the weights are
     reweighted in the log domain per trial (the paper's eq. (lamu)):
@@ -504,7 +504,7 @@ def gsf_update_trials(prior: MixtureTrials, meas: LinearMeasurement, Y) -> Trial
     ------
     ValueError
         On a wrong prior or sensor type, mismatched dimensions, a partly-NaN
-        or non-finite row of ``Y``, or any error of ``gsf_update`` for a
+        or non-finite row of ``Y``, or any error of :func:`~wasserstein_est.gsf_update` for a
         trial (prefixed ``trial b:``).
     """
     _check_models(prior, meas=meas, name="prior", check_meas=True)
@@ -539,7 +539,7 @@ def _gsf_trials(w, means, covs, meas, Yv, measured, groups: _Groups | None = Non
 
 
 def predict_trials(belief, dynamics: LinearDynamics):
-    r"""The exact linear prediction (:func:`~wasserstein_est.filtering.prediction.predict`) of B trials at once.
+    r"""The exact linear prediction (:func:`~wasserstein_est.predict`) of B trials at once.
 
     .. math:: x_{bi}' = F x_{bi}, \qquad P_{bi}' = F P_{bi} F^T + Q, \quad \text{weights unchanged.}
 
@@ -559,7 +559,7 @@ def predict_trials(belief, dynamics: LinearDynamics):
     ValueError
         On a wrong belief or dynamics type or mismatched dimensions.
     FloatingPointError
-        If a predicted belief overflows float64 (as ``predict``).
+        If a predicted belief overflows float64 (as :func:`~wasserstein_est.predict`).
     """
     _check_models(belief, dynamics=dynamics, check_dynamics=True)
     if isinstance(belief, GaussianTrials):
@@ -598,7 +598,7 @@ class TrialsRun:
 
 def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement, ys, *,
                       update_first: bool = False) -> TrialsRun:
-    r""":func:`~wasserstein_est.filtering.loop.run_filter` for B trials at once (Kalman or GSF).
+    r""":func:`~wasserstein_est.run_filter` for B trials at once (Kalman or GSF).
 
     Each step predicts every trial with :func:`predict_trials` and updates
     with :func:`kalman_update_trials` (a :class:`GaussianTrials` belief) or
@@ -700,7 +700,7 @@ def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray
 
     Each of those runs its first steps in the exact two-part form
     (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`, as
-    :func:`~wasserstein_est.filtering.loop.run_filter` does) and the rest in the
+    :func:`~wasserstein_est.run_filter` does) and the rest in the
     batched loop as a trial of its own; the other trials run batched
     together.  The results are put back in trial order.
     """

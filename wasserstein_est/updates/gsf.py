@@ -29,7 +29,7 @@ beyond it the update raises ``ValueError`` naming ``y``.  That guarded path cost
 calls more than the update, so it runs only for a measurement farther than :data:`FAR_SIGMA`
 standard deviations from every component (or data outside the kernels' benign range, or a
 nonlinear sensor); nearer, a linear sensor's update runs on the batched kernels of
-:mod:`wasserstein_est.kalman` (equal to the guarded path to round-off).
+:mod:`wasserstein_est.updates.kalman` (equal to the guarded path to round-off).
 """
 
 from __future__ import annotations
@@ -45,9 +45,9 @@ from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
 #: A measurement farther than this many standard deviations (sqrt of the smallest squared Mahalanobis
-#: distance) from every component is updated by :func:`~wasserstein_est.kalman.linear_update_batch`,
+#: distance) from every component is updated by :func:`~wasserstein_est.updates.kalman.linear_update_batch`,
 #: whose relative Mahalanobis distances keep the weights accurate there; nearer, the batched kernels
-#: (:func:`~wasserstein_est.kalman.fast_linear_update_batch`, the trials, :func:`gsf_update_batch`) use
+#: (:func:`~wasserstein_est.updates.kalman.fast_linear_update_batch`, the trials, :func:`~wasserstein_est.gsf_update_batch`) use
 #: plain distances, whose differences then carry errors of at most ~eps * FAR_SIGMA**2 ~ 2e-10.
 FAR_SIGMA = 1e3
 
@@ -210,7 +210,7 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
     ``Y`` may also be stacked columns (T, m, 1), or (T,) for a 1-D sensor.
     Gains and covariances are computed once and the T updates are vectorized;
     returns a list of T posterior mixtures (their covariance arrays are shared).
-    A measurement farther than :data:`FAR_SIGMA` standard deviations from every
+    A measurement farther than :data:`~wasserstein_est.updates.gsf.FAR_SIGMA` standard deviations from every
     component is updated by :func:`gsf_update` instead, whose relative
     Mahalanobis distances keep the weights accurate there (or raise where
     float64 cannot give them).
