@@ -12,7 +12,7 @@ What is guaranteed
   unless ``resume`` (continue it) or ``force`` (discard it) is given, or
   ``continue_same`` and it holds a campaign of the same configuration (then it
   is continued; a different configuration is refused with the fields named,
-  :class:`CampaignConfigMismatch`); ``resume`` without a readable
+  :class:`~wasserstein_est.experiments.campaign.CampaignConfigMismatch`); ``resume`` without a readable
   ``config.json`` is refused and leaves every file as it is.
 - *Nothing foreign is mixed in.*  Every record carries the campaign's
   ``fingerprint`` (:func:`~wasserstein_est.experiments.campaign.fingerprint`: a hash of the configuration, seed
@@ -764,7 +764,7 @@ def run_campaign(
         A folder that holds a campaign of this very configuration (the same
         :func:`fingerprint`) is continued as with ``resume`` (a finished one
         runs nothing); a folder holding another configuration raises
-        :class:`CampaignConfigMismatch`, any other non-empty folder the usual
+        :class:`~wasserstein_est.experiments.campaign.CampaignConfigMismatch`, any other non-empty folder the usual
         refusal.  (The command line passes True: rerunning a command is safe.)
     validate : callable, optional
         ``validate(config, record)`` raising ValueError if a stored record is incomplete.

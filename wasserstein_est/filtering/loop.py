@@ -412,7 +412,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
 
     Notes
     -----
-    A Gaussian belief with :class:`LinearDynamics`, :class:`LinearMeasurement`
+    A Gaussian belief with :class:`~wasserstein_est.LinearDynamics`, :class:`~wasserstein_est.LinearMeasurement`
     (constant, or a schedule of them) and ``update="kalman"`` runs a fast loop on
     arrays validated once (equal to the general loop to round-off; any step
     outside its benign range runs the general, guarded functions).

@@ -52,7 +52,7 @@ PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
 
 @dataclass(frozen=True)
 class MixtureFit:
-    """A Gaussian mixture fitted by EM (:func:`fit_mixture`), with its convergence record."""
+    """A Gaussian mixture fitted by EM (:func:`~wasserstein_est.filtering.prediction.fit_mixture`), with its convergence record."""
 
     mixture: GaussianMixture  #: the fitted mixture
     converged: bool  #: EM met ``tol`` within ``max_iter`` (scikit-learn's ``converged_``)
@@ -71,7 +71,7 @@ class MonteCarloPrediction:
     init: str = "kmeans"  #: EM's initialization: ``init_params`` as used (``"belief"`` or scikit-learn's)
 
 
-#: Implementations of :func:`fit_mixture`'s EM: the batched NumPy one and scikit-learn's (the reference).
+#: Implementations of :func:`~wasserstein_est.filtering.prediction.fit_mixture`'s EM: the batched NumPy one and scikit-learn's (the reference).
 EM_BACKENDS = ("numpy", "sklearn")
 
 
@@ -93,7 +93,7 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
     starts the one with the largest lower bound is kept.
 
     ``em_backend="numpy"`` (the default) runs scikit-learn's algorithm batched over
-    the components (:func:`em_fit`: two matrix products per iteration, points x
+    the components (:func:`~wasserstein_est.filtering.prediction.em_fit`: two matrix products per iteration, points x
     components); ``"sklearn"`` runs ``sklearn.mixture.GaussianMixture`` itself, the
     reference.  Both take the same start from ``seed`` (scikit-learn's own k-means
     for ``"kmeans"``), the same stopping rule and ``reg_covar``, and agree to
@@ -110,7 +110,7 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
         ``numpy.random.RandomState``, shared by the ``n_init`` starts).
     reg_covar, max_iter, tol, n_init, init_params
         scikit-learn's ``GaussianMixture`` options, with its defaults
-        (``init_params`` one of :data:`EM_INITS`).
+        (``init_params`` one of :data:`~wasserstein_est.filtering.prediction.EM_INITS`).
     init_mixture : GaussianMixture, optional
         EM's starting point (scikit-learn's ``weights_init``, ``means_init``
         and ``precisions_init``; ``init_params`` is then not used, and
@@ -173,7 +173,7 @@ def fit_mixture(points, n_components: int, *, seed=None, reg_covar: float = 1e-6
 
 def _fit_sklearn(points, n_components, seed, reg_covar, max_iter, tol, n_init, init_params,
                  init_mixture) -> MixtureFit:
-    """:func:`fit_mixture` by ``sklearn.mixture.GaussianMixture`` (the reference implementation)."""
+    """:func:`~wasserstein_est.filtering.prediction.fit_mixture` by ``sklearn.mixture.GaussianMixture`` (the reference implementation)."""
     from sklearn.exceptions import ConvergenceWarning  # loaded on first use
     from sklearn.mixture import GaussianMixture as SkGaussianMixture
 
@@ -242,7 +242,7 @@ def em_fit(points: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.
            reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-3) -> MixtureFit:
     r"""EM for a full-covariance Gaussian mixture from a given start, batched over the components.
 
-    scikit-learn's ``GaussianMixture`` iteration (see :func:`fit_mixture`) with
+    scikit-learn's ``GaussianMixture`` iteration (see :func:`~wasserstein_est.filtering.prediction.fit_mixture`) with
     the same stopping rule: at iteration :math:`t = 1, 2, \dots` the E-step's
     lower bound :math:`\ell_t` (the mean log-likelihood under the current
     parameters) is computed, then the M-step; stop when
@@ -264,7 +264,7 @@ def em_fit(points: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.
     covs : ndarray (M, n, n)
         The start; positive definite.
     reg_covar, max_iter, tol
-        As in :func:`fit_mixture` (not validated here).
+        As in :func:`~wasserstein_est.filtering.prediction.fit_mixture` (not validated here).
 
     Returns
     -------
@@ -401,7 +401,7 @@ EM_INITS = ("kmeans", "k-means++", "random", "random_from_data")
 
 
 def check_em_options(*, reg_covar, max_iter, tol, n_init, init_params, extra_inits: tuple = ()) -> None:
-    """The EM options of :func:`fit_mixture`, checked here so that errors name our arguments.
+    """The EM options of :func:`~wasserstein_est.filtering.prediction.fit_mixture`, checked here so that errors name our arguments.
 
     Raises
     ------
@@ -501,7 +501,7 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
         ``init``.  The others are scikit-learn's; the draws are the same for
         all of them.
     em_backend : {"numpy", "sklearn"}
-        The EM implementation of :func:`fit_mixture`: the batched NumPy one
+        The EM implementation of :func:`~wasserstein_est.filtering.prediction.fit_mixture`: the batched NumPy one
         (default) or scikit-learn's ``GaussianMixture`` (the reference); they
         agree to round-off.
 

@@ -30,7 +30,7 @@ model                    outputs                       Stone Soup
 The elevation is written with ``atan2`` (Stone Soup: :math:`\arcsin(\Delta_z / \rho)`,
 the same value, better conditioned near the poles).  The Jacobians are exact:
 CasADi differentiates these expressions (a hand-written ``jacobian=`` would make
-:meth:`~wasserstein_est.models.nonlinear.NonlinearMeasurement.evaluate` loop in Python);
+the ``evaluate`` of :class:`~wasserstein_est.NonlinearMeasurement` loop in Python);
 the tests compare them with the closed forms (to 1e-12) and with Stone Soup's
 finite-difference Jacobians (to 1e-5 relative, the accuracy of forward differences);
 an EKF track across :math:`\pm 180^\circ` equals Stone Soup's ``ExtendedKalmanUpdater``

@@ -992,7 +992,7 @@ def factor_ok(L: np.ndarray) -> np.ndarray:
 def stack_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower Cholesky factors of a stack (K, m, m) and the mask of the positive definite ones.
 
-    The column recursion (:func:`small_cholesky`) for long stacks of small matrices, else LAPACK
+    The column recursion (:func:`~wasserstein_est.updates.kalman.small_cholesky`) for long stacks of small matrices, else LAPACK
     (failing matrices found one by one); a failed factor is the identity.  Call under
     ``np.errstate(all="ignore")``.
     """
@@ -1019,7 +1019,7 @@ def stack_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def small_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Z with L_k Z_k = B_k for lower-triangular L (K, m, m) and B (K, m, r): forward substitution
-    (entries-first, as :func:`small_cholesky`)."""
+    (entries-first, as :func:`~wasserstein_est.updates.kalman.small_cholesky`)."""
     return np.ascontiguousarray(_forward_t(_entries_first(L), _entries_first(B)).transpose(2, 0, 1))
 
 
@@ -1041,7 +1041,7 @@ def _forward_t(Lt: np.ndarray, Bt: np.ndarray) -> np.ndarray:
 
 
 def stack_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Z with L_k Z_k = B_k (L lower triangular): :func:`small_forward` or LAPACK, as :func:`stack_cholesky`."""
+    """Z with L_k Z_k = B_k (L lower triangular): :func:`small_forward` or LAPACK, as :func:`~wasserstein_est.updates.kalman.stack_cholesky`."""
     K, m, _ = L.shape
     return small_forward(L, B) if K >= SMALL_STACK and m <= SMALL_DIM else np.linalg.solve(L, B)
 
@@ -1114,7 +1114,7 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
     .. math:: S_k = C P_k C^T + R, \quad K_k = P_k C^T S_k^{-1}, \quad
               P_k^+ = (I - K_k C) P_k (I - K_k C)^T + K_k R K_k^T,
 
-    with the factors of :func:`stack_cholesky` (closed-form column recursions for long stacks of
+    with the factors of :func:`~wasserstein_est.updates.kalman.stack_cholesky` (closed-form column recursions for long stacks of
     small matrices, LAPACK otherwise; the scalar formulas for m = 1).  Call under ``np.errstate(all="ignore")``; the
     components outside the kernel's range have ``ok`` False (their numbers are not to be used).
     """
@@ -1186,7 +1186,7 @@ def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
 
 
 def _cholesky_t(St: np.ndarray) -> np.ndarray:
-    """The column recursion of :func:`small_cholesky` on an entries-first stack (m, m, K)."""
+    """The column recursion of :func:`~wasserstein_est.updates.kalman.small_cholesky` on an entries-first stack (m, m, K)."""
     m = St.shape[0]
     L = np.zeros_like(St)
     for j in range(m):

@@ -74,7 +74,7 @@ Departures from the authors' ``Frank_Wolfe.m``
   eigenvalues, so the secular equation has that many terms and :math:`K - I` is a rank-``2 min(n, m)``
   update of a multiple of the x-block identity; for a scalar y all of it is closed form), solved for
   :math:`t = \gamma - \lambda_1` so that a large radius (:math:`t \sim 1/\rho`) loses no digits.
-- Every solve runs at unit scale (:func:`unit_scale`, an exact power of 4 of :math:`\mathrm{tr}\,\Sigma/d`):
+- Every solve runs at unit scale (:func:`~wasserstein_est.updates.robust.frank_wolfe.unit_scale`, an exact power of 4 of :math:`\mathrm{tr}\,\Sigma/d`):
   the gain does not depend on the units, bit for bit under powers of 4 and to round-off otherwise.
 - ``warm_start``: a gain (the previous filter step's) whose oracle answer :math:`L(G_0)`, a feasible
   point, starts the iteration when it beats :math:`\Sigma`.  The stopping rule is unchanged.
@@ -85,7 +85,7 @@ Departures from the authors' ``Frank_Wolfe.m``
   the limit.  Callers must not use such an answer: :func:`~wasserstein_est.updates.robust.update.wdr_update`
   falls back to the SDP or raises.
 - Backends: the NumPy iteration, and the same iteration compiled by Numba
-  (:mod:`wasserstein_est.robust._fw_numba`, when installed; the filter loops use it), which a small
+  (:mod:`wasserstein_est.updates.robust._fw_numba`, when installed; the filter loops use it), which a small
   problem needs: NumPy's ~1 us per call times ~40 calls an iteration is most of an update's cost at
   d = 10 (the profile is in ``benchmarks/bench_wdr_filter.py``'s notes).
 """
@@ -398,7 +398,7 @@ def linear_oracle(Sigma: np.ndarray, G: np.ndarray, rho: float) -> tuple[np.ndar
     ------
     ValueError
         Never for valid inputs; an internal kernel (no validation: ``rho > 0`` and a positive definite
-        ``Sigma`` are the caller's, as in :func:`wdr_frank_wolfe`).
+        ``Sigma`` are the caller's, as in :func:`~wasserstein_est.wdr_frank_wolfe`).
     """
     n = G.shape[0]
     return _oracle(Sigma, n, G, float(rho), float(np.trace(Sigma[:n, :n])))
@@ -569,7 +569,7 @@ def wdr_frank_wolfe(
         the certificate are the same.
     backend : {"numpy", "auto", "numba"}, default "numpy"
         ``"numba"`` (or ``"auto"`` with Numba installed) runs the same exact-step iteration compiled
-        (:mod:`wasserstein_est.robust._fw_numba`; ``history`` then holds only the last objective and
+        (:mod:`wasserstein_est.updates.robust._fw_numba`; ``history`` then holds only the last objective and
         gap); the filter loops use ``"auto"``.
 
     Returns
@@ -587,7 +587,7 @@ def wdr_frank_wolfe(
 
     Notes
     -----
-    The solve runs at unit scale (:func:`unit_scale`: :math:`\Sigma / s`, :math:`\rho / \sqrt s`,
+    The solve runs at unit scale (:func:`~wasserstein_est.updates.robust.frank_wolfe.unit_scale`: :math:`\Sigma / s`, :math:`\rho / \sqrt s`,
     exact powers of two) and scales back (:math:`S^\star s`), so the gain does not depend on the units.
 
     Examples
@@ -614,7 +614,7 @@ def wdr_frank_wolfe(
 
 def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, step="exact", G_warm=None, *,
                   record=True, backend="auto", t0=None) -> WDRResult:
-    r""":func:`wdr_frank_wolfe` on inputs already validated (no checks: for callers that built them).
+    r""":func:`~wasserstein_est.wdr_frank_wolfe` on inputs already validated (no checks: for callers that built them).
 
     Parameters
     ----------
@@ -625,7 +625,7 @@ def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, 
     rho : float
         ``>= 0``.
     tol, max_iter, step
-        As :func:`wdr_frank_wolfe`.
+        As :func:`~wasserstein_est.wdr_frank_wolfe`.
     G_warm : ndarray (n, m) or None
         Warm-start gain.
     record : bool
@@ -696,7 +696,7 @@ def _batched_newton(fun, lo, hi, x, xtol, active):
 
 def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
                           max_iter: int = DEFAULT_MAX_ITER, warm_start=None) -> dict:
-    r""":func:`wdr_frank_wolfe` (exact line search) for a stack of problems sharing ``n``.
+    r""":func:`~wasserstein_est.wdr_frank_wolfe` (exact line search) for a stack of problems sharing ``n``.
 
     The same iterations as the single-problem solver (the rank-``r`` oracle, the secular equation in
     :math:`t = \gamma - \lambda_1`, each problem at its own unit scale), batched over a leading axis
@@ -709,11 +709,11 @@ def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
     Sigma : array-like (B, d, d)
         Each symmetric positive definite.
     n, tol, max_iter
-        As :func:`wdr_frank_wolfe`.
+        As :func:`~wasserstein_est.wdr_frank_wolfe`.
     rho : float or array-like (B,)
         One radius, or one per problem (each a number ``>= 0``).
     warm_start : array-like (B, n, m), optional
-        Gains to start from, as :func:`wdr_frank_wolfe`'s ``warm_start``.
+        Gains to start from, as :func:`~wasserstein_est.wdr_frank_wolfe`'s ``warm_start``.
 
     Returns
     -------
@@ -814,7 +814,7 @@ def _batch_gap(E, G, n):
 
 
 def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, G_warm=None) -> dict:
-    """:func:`wdr_frank_wolfe_batch` on validated inputs (``Sig`` (B, d, d) symmetric positive definite, ``rho`` (B,))."""
+    """:func:`~wasserstein_est.wdr_frank_wolfe_batch` on validated inputs (``Sig`` (B, d, d) symmetric positive definite, ``rho`` (B,))."""
     B, d, _ = Sig.shape
     scale = np.array([unit_scale(S) for S in Sig])
     Sg = Sig / scale[:, None, None]
