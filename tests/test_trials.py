@@ -261,8 +261,8 @@ def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     """A model whose Riccati recursion ends on a 2-cycle in float64 (no fixed point) still reuses, bit for bit."""
     from wasserstein_est.filtering import loop as filtering
     calls = []
-    real = filtering._fast_covariance_part
-    monkeypatch.setattr(filtering, "_fast_covariance_part", lambda *a: calls.append(1) or real(*a))
+    real = filtering.fast_covariance_part
+    monkeypatch.setattr(filtering, "fast_covariance_part", lambda *a: calls.append(1) or real(*a))
     dyn = we.LinearDynamics([[0.396, -0.777], [1.384, -0.438]], np.diag([0.22, 0.34]))
     meas = we.LinearMeasurement([[0.45, -0.1]], [[0.5]])
     ys = np.random.default_rng(13).standard_normal((1000, 1))

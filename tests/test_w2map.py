@@ -6,7 +6,8 @@ from scipy.special import logsumexp
 
 import wasserstein_est as we
 from wasserstein_est.updates.joint_sampling import sample_joint
-from wasserstein_est.updates.w2map import gain_features, n_coefficients
+from wasserstein_est.updates.w2map import n_coefficients
+from wasserstein_est.updates.w2map_features import gain_features
 
 
 def _mixture_1d():

@@ -47,7 +47,7 @@ from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import AngleWarning
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
 from ..updates.gsf import gsf_step
-from ..updates.kalman import (KalmanStep, _fast_covariance_part, _fast_mean_part, _fast_y, check_linearization,
+from ..updates.kalman import (KalmanStep, fast_covariance_part, fast_mean_part, fast_y, check_linearization,
                      diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
@@ -556,7 +556,7 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
                     unconverged: str = "sdp", **options) -> FilterRun:
     """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Wasserstein update.
 
-    The same recursion as the general loop with :func:`~wasserstein_est.updates.robust.update.wdr_update`, on arrays
+    The same recursion as the general loop with :func:`~wasserstein_est.wdr_update`, on arrays
     validated once (the options, ``rho``, the model); the nominal joint of each step is built here and not
     re-validated, and each Frank-Wolfe solve is warm-started from the previous step's gain (``warm_start``
     for the first).  A warm start changes only the path: each step meets the same certified tolerance, and
@@ -737,7 +737,7 @@ def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                 post = prior
             else:
                 try:
-                    y = _fast_y(rows[k], meas)
+                    y = fast_y(rows[k], meas)
                 except ValueError as exc:
                     raise ValueError(f"ys[{k}]: {exc}") from None
                 parts = cache_of(meas)
@@ -745,10 +745,10 @@ def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                 if parts is not None and key in parts:
                     part = parts[key]
                 else:
-                    part = _fast_covariance_part(prior.cov, C, R, covariance_form, meas.R_factor)
+                    part = fast_covariance_part(prior.cov, C, R, covariance_form, meas.R_factor)
                     if parts is not None and len(parts) < _REUSE_LIMIT:
                         parts[key] = part
-                moved = None if part is None else _fast_mean_part(prior.mean, y, C, part)
+                moved = None if part is None else fast_mean_part(prior.mean, y, C, part)
                 if moved is None:  # outside the kernel's range: the guarded general update
                     if src is not None:
                         checked(prior, src, src_dyn)

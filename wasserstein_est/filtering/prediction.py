@@ -41,7 +41,7 @@ import numpy as np
 
 from .._validation import check_covariance, check_rng, freeze
 from ..types.ensemble import Ensemble
-from ..types.gaussian import Gaussian, GaussianMixture, _check_n_samples
+from ..types.gaussian import Gaussian, GaussianMixture, check_n_samples
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
 from ..errors import SolverFailedError
 from ..linalg import cholesky_or_raise, psd_factor, symmetric_part
@@ -524,7 +524,7 @@ def predict_monte_carlo(belief, dynamics, *, n_samples: int, n_components: int, 
     check_em_options(reg_covar=reg_covar, max_iter=max_iter, tol=tol, n_init=n_init, init_params=init_params,
                      extra_inits=("belief",))
     gen = check_rng(rng)
-    N = _check_n_samples(n_samples)
+    N = check_n_samples(n_samples)
     flow = _flow(dynamics, u)
     warm = init_params == "belief"
     if warm and isinstance(belief, GaussianMixture) and belief.n_components == n_components:

@@ -46,7 +46,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from .._validation import check_array, check_covariance, check_weights, freeze
-from ..types.gaussian import Gaussian, GaussianMixture, _Frozen
+from ..types.gaussian import Gaussian, GaussianMixture, Frozen
 from ..models.dynamics import LinearDynamics
 from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
 from ..updates.kalman import (DIFFUSE_RATIO, CovariancePartBatch, covariance_part_batch, kalman_step, mean_part_batch, run_diffuse_head, stack_right)
@@ -55,7 +55,7 @@ from ..models.measurement import LinearMeasurement
 from .prediction import predict
 
 
-class GaussianTrials(_Frozen):
+class GaussianTrials(Frozen):
     r"""B Gaussians :math:`\mathcal N(x_b, P_b)`, one per trial (arrays read-only copies).
 
     Parameters
@@ -131,7 +131,7 @@ class GaussianTrials(_Frozen):
         return f"GaussianTrials(n_trials={self.n_trials}, dim={self.dim})"
 
 
-class MixtureTrials(_Frozen):
+class MixtureTrials(Frozen):
     r"""B Gaussian mixtures :math:`\sum_i \lambda_{bi} \mathcal N(x_{bi}, P_{bi})`, one per trial.
 
     Parameters

@@ -25,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import callback_output, check_array, check_covariance, freeze
-from ..types.gaussian import _Frozen
-from .nonlinear import _trace
+from ..types.gaussian import Frozen
+from .nonlinear import trace_callable
 
 #: Relative tolerance of the check that a ``vectorized`` map agrees with ``f`` (round-off of a
 #: differently ordered evaluation of the same formula, far below any modelling error).
@@ -56,7 +56,7 @@ def _check_points(x, n: int) -> np.ndarray:
     return pts
 
 
-class LinearDynamics(_Frozen):
+class LinearDynamics(Frozen):
     r"""Linear Gaussian dynamics :math:`x' = F x + B u + w`, :math:`w \sim \mathcal N(0, Q)`.
 
     Parameters
@@ -180,7 +180,7 @@ class LinearDynamics(_Frozen):
         return f"LinearDynamics(F={self._F!r}, Q={self._Q!r}{b})"
 
 
-class NonlinearDynamics(_Frozen):
+class NonlinearDynamics(Frozen):
     r"""Nonlinear dynamics :math:`x' = f(x) + w`, :math:`w \sim \mathcal N(0, Q)`.
 
     Parameters
@@ -244,7 +244,7 @@ class NonlinearDynamics(_Frozen):
             x_sym = ca.SX.sym("x", n)
             traced = (x_sym, ca.vec(f(x_sym)))
         elif callable(f):
-            traced = _trace(f, n)
+            traced = trace_callable(f, n)
         else:
             raise ValueError(f"f must be callable or a casadi.Function; got {type(f).__name__}")
         for name, fun in (("jacobian", jacobian), ("vectorized", vectorized)):

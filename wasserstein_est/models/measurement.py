@@ -15,11 +15,11 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import as_measurement_matrix, as_square, check_array, check_measurement, freeze
-from ..types.gaussian import _Frozen
+from ..types.gaussian import Frozen
 from ..linalg import psd_factor
 
 
-class LinearMeasurement(_Frozen):
+class LinearMeasurement(Frozen):
     r"""The linear Gaussian sensor :math:`y = C x + n`, :math:`n \sim \mathcal N(0, R)`.
 
     Parameters

@@ -48,7 +48,7 @@ from typing import Literal
 import numpy as np
 
 from .._validation import callback_output, as_square, check_array, check_measurement, freeze
-from ..types.gaussian import _Frozen
+from ..types.gaussian import Frozen
 from ..linalg import symmetric_part
 from .measurement import LinearMeasurement
 from .unscented import check_unscented_params, sigma_points_unchecked
@@ -61,7 +61,7 @@ Linearization = Literal["first-order", "unscented"]
 LINEARIZATIONS = ("first-order", "unscented")
 
 
-def _trace(g, n: int):
+def trace_callable(g, n: int):
     """CasADi expression of g(x) for a symbolic x, or None if g cannot be traced."""
     import casadi as ca  # loaded on first use: `import wasserstein_est` pulls no solver
 
@@ -90,7 +90,7 @@ def _trace(g, n: int):
         return None
 
 
-class NonlinearMeasurement(_Frozen):
+class NonlinearMeasurement(Frozen):
     r"""The sensor :math:`y = g(x) + n`, :math:`n \sim \mathcal N(0, R)`.
 
     Parameters
@@ -138,7 +138,7 @@ class NonlinearMeasurement(_Frozen):
             x_sym = ca.SX.sym("x", n)
             traced = (x_sym, ca.vec(g(x_sym)))
         elif callable(g):
-            traced = _trace(g, n)
+            traced = trace_callable(g, n)
         else:
             raise ValueError(f"g must be callable or a casadi.Function; got {type(g).__name__}")
         fn = None

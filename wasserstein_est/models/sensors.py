@@ -1,6 +1,6 @@
 r"""Ready sensor models: bearing, range and elevation of a target seen from a sensor position.
 
-Each model is a :class:`~wasserstein_est.models.nonlinear.NonlinearMeasurement` with its
+Each model is a :class:`~wasserstein_est.NonlinearMeasurement` with its
 angular outputs declared (``angles``), so innovations are wrapped to
 :math:`[-\pi, \pi)` and sigma-point means of angles are circular means: a
 track that crosses :math:`\pm 180^\circ` needs nothing more.  The conventions

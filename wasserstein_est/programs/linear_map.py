@@ -35,7 +35,7 @@ import numpy as np
 from .._validation import PSD_RTOL, check_array, check_covariance
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import SolverFailedError
-from ..updates.gsf import _check_mixture_pair
+from ..updates.gsf import check_mixture_pair
 from ..updates.kalman import kalman_gains
 from ..linalg import psd_factor
 from ..models.measurement import LinearMeasurement
@@ -439,7 +439,7 @@ def solve_gsf_bound(
     >>> bool(np.isclose(res.objective, we.gsf_bound_objective(res.H, mix, meas)))
     True
     """
-    _check_mixture_pair(prior_mixture, meas)
+    check_mixture_pair(prior_mixture, meas)
     _check_solver_name(solver)
     M, n, m = prior_mixture.n_components, prior_mixture.dim, meas.dim_meas
     C, R = per_component(M, *component_models(prior_mixture.means, prior_mixture.covs, meas, linearization,

@@ -47,7 +47,7 @@ from scipy.optimize import minimize
 from .._interrupt import InterruptGuard
 from ..types.gaussian import GaussianMixture
 from ..errors import NGSFFallbackWarning
-from ..updates.gsf import _check_mixture_pair, gsf_step
+from ..updates.gsf import check_mixture_pair, gsf_step
 from ..updates.kalman import joseph_covariance, kalman_gains
 from ..models.nonlinear import component_models, per_component
 from ..objectives.costs import costs_per_component
@@ -150,7 +150,7 @@ def ngsf_analytic_optimum(prior_mixture: GaussianMixture, meas, linearization: s
     >>> round(value, 6), i
     (1.333333, 0)
     """
-    _check_mixture_pair(prior_mixture, meas)
+    check_mixture_pair(prior_mixture, meas)
     C, R, _ = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization, unscented_params)
     K = kalman_gains(prior_mixture.covs, C, R)
     J = costs_per_component(K, prior_mixture.covs, C, R)

@@ -43,7 +43,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..updates.w2map import _softmax, gain_features, quadratic_features, quadratic_size
+from ..updates.w2map_features import gain_features, quadratic_features, quadratic_size, softmax
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -68,7 +68,7 @@ def gsf_class_program(Phi: np.ndarray, Xs: np.ndarray, ridge: float = 0.0, *, so
     Parameters
     ----------
     Phi : ndarray (N, p)
-        Features :math:`\phi(y_j)` (:func:`~wasserstein_est.updates.w2map.gain_features`).
+        Features :math:`\phi(y_j)` (:func:`~wasserstein_est.updates.w2map_features.gain_features`).
     Xs : ndarray (N, n)
         Scaled states.
     ridge : float
@@ -102,7 +102,7 @@ def gsf_class_program(Phi: np.ndarray, Xs: np.ndarray, ridge: float = 0.0, *, so
 
 def joint_objective(W: np.ndarray, coef: np.ndarray, Ys: np.ndarray, Xs: np.ndarray, ridge: float) -> float:
     """The joint class's training objective at logit coefficients W (nq, M) and gain coefficients (M (1+m), n)."""
-    w = _softmax(quadratic_features(Ys) @ W)
+    w = softmax(quadratic_features(Ys) @ W)
     r = Xs - gain_features(w, Ys) @ coef
     return float(np.mean(np.sum(r**2, axis=1)) + ridge * np.sum(coef**2))
 
@@ -126,7 +126,7 @@ def joint_derivatives(theta: np.ndarray, Ys: np.ndarray, Xs: np.ndarray, M: int,
     Wt, G = theta[:nw].reshape(M, nq), theta[nw:].reshape(M, 1 + m, n)
     q = quadratic_features(Ys)
     u = np.hstack([np.ones((N, 1)), Ys])
-    w = _softmax(q @ Wt.T)  # (N, M)
+    w = softmax(q @ Wt.T)  # (N, M)
     c = np.einsum("ja,iab->jib", u, G)  # (N, M, n)
     T = np.einsum("ji,jib->jb", w, c)
     r = Xs - T

@@ -18,10 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import check_array, check_weights, freeze
-from .gaussian import _Frozen
+from .gaussian import Frozen
 
 
-class Ensemble(_Frozen):
+class Ensemble(Frozen):
     r"""N weighted members :math:`\sum_j w_j \delta_{x_j}` (see the module docstring).
 
     Parameters

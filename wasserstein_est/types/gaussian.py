@@ -14,17 +14,17 @@ from scipy.special import logsumexp
 from .._validation import as_means, as_square, as_vector, check_array, check_covariance, check_rng, check_weights, freeze
 from ..linalg import chol_logdet, cholesky_or_raise, psd_factor
 
-_LOG_2PI = np.log(2.0 * np.pi)
+LOG_2PI = np.log(2.0 * np.pi)
 
 
-class _Frozen:
+class Frozen:
     __slots__ = ()
 
     def __setattr__(self, key, value):
         raise AttributeError(f"{type(self).__name__} is immutable; build a new one instead")
 
 
-def _gaussian_logpdf(x: np.ndarray, means: np.ndarray, covs: np.ndarray, name: str) -> np.ndarray:
+def gaussian_logpdf(x: np.ndarray, means: np.ndarray, covs: np.ndarray, name: str) -> np.ndarray:
     """log N(x_k; means_i, covs_i) for x (N, n), means (M, n), covs (M, n, n) -> (N, M)."""
     L = cholesky_or_raise(covs, name, indexed=means.shape[0] > 1)  # (M, n, n)
     diff = x[:, None, :] - means[None, :, :]  # (N, M, n)
@@ -32,7 +32,7 @@ def _gaussian_logpdf(x: np.ndarray, means: np.ndarray, covs: np.ndarray, name: s
     z = np.linalg.solve(L, np.transpose(diff, (1, 2, 0)))  # (M, n, N)
     maha = np.sum(z**2, axis=1).T  # (N, M)
     n = means.shape[1]
-    return -0.5 * (maha + chol_logdet(L)[None, :] + n * _LOG_2PI)
+    return -0.5 * (maha + chol_logdet(L)[None, :] + n * LOG_2PI)
 
 
 def _as_points(x, n: int) -> tuple[np.ndarray, bool]:
@@ -44,7 +44,7 @@ def _as_points(x, n: int) -> tuple[np.ndarray, bool]:
     return arr, single
 
 
-class Gaussian(_Frozen):
+class Gaussian(Frozen):
     r"""A multivariate Gaussian :math:`\mathcal N(x, P)`.
 
     Parameters
@@ -110,13 +110,13 @@ class Gaussian(_Frozen):
     def logpdf(self, x) -> np.ndarray | float:
         """Log density at ``x`` of shape (n,) or (N, n); needs a positive-definite covariance."""
         pts, single = _as_points(x, self.dim)
-        out = _gaussian_logpdf(pts, self._mean[None], self._cov[None], "cov")[:, 0]
+        out = gaussian_logpdf(pts, self._mean[None], self._cov[None], "cov")[:, 0]
         return float(out[0]) if single else out
 
     def sample(self, n_samples: int, rng=None) -> np.ndarray:
         """Draw ``n_samples`` points, shape (n_samples, n); works for singular covariances."""
         gen = check_rng(rng)
-        n_samples = _check_n_samples(n_samples)
+        n_samples = check_n_samples(n_samples)
         z = gen.standard_normal((n_samples, self.dim))
         return self._mean + z @ psd_factor(self._cov).T
 
@@ -124,13 +124,13 @@ class Gaussian(_Frozen):
         return f"Gaussian(mean={self._mean!r}, cov={self._cov!r})"
 
 
-def _check_n_samples(n_samples) -> int:
+def check_n_samples(n_samples) -> int:
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples must be a positive integer; got {n_samples!r}")
     return int(n_samples)
 
 
-class GaussianMixture(_Frozen):
+class GaussianMixture(Frozen):
     r"""A Gaussian mixture :math:`\sum_i \lambda_i \mathcal N(x_i, P_i)` (the paper's eq. (MoG1)).
 
     Parameters
@@ -256,7 +256,7 @@ class GaussianMixture(_Frozen):
 
     def sample(self, n_samples: int, rng=None) -> np.ndarray:
         """Draw ``n_samples`` points, shape (n_samples, n); singular covariances are fine."""
-        return self._sample_labelled(_check_n_samples(n_samples), check_rng(rng))[0]
+        return self._sample_labelled(check_n_samples(n_samples), check_rng(rng))[0]
 
     def _sample_labelled(self, n_samples: int, gen: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`sample` (the same draws) with each point's component index, shape (n_samples,)."""
@@ -268,7 +268,7 @@ class GaussianMixture(_Frozen):
     def component_logpdf(self, x) -> np.ndarray:
         """Per-component log densities, shape (N, M) for x of shape (N, n)."""
         pts, _ = _as_points(x, self.dim)
-        return _gaussian_logpdf(pts, self._means, self._covs, "covs")
+        return gaussian_logpdf(pts, self._means, self._covs, "covs")
 
     def logpdf(self, x) -> np.ndarray | float:
         r"""Log density :math:`\log \sum_i \lambda_i \mathcal N(x; x_i, P_i)` via ``logsumexp``.
@@ -278,7 +278,7 @@ class GaussianMixture(_Frozen):
         pts, single = _as_points(x, self.dim)
         with np.errstate(divide="ignore"):
             logw = np.log(self._weights)
-        out = logsumexp(_gaussian_logpdf(pts, self._means, self._covs, "covs") + logw, axis=1)
+        out = logsumexp(gaussian_logpdf(pts, self._means, self._covs, "covs") + logw, axis=1)
         return float(out[0]) if single else out
 
     def __repr__(self) -> str:

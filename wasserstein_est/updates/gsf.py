@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from ..types.gaussian import Gaussian, GaussianMixture
 from .._validation import as_measurement_batch
-from .kalman import (CovarianceForm, LinearUpdateBatch, _fast_y, check_linearization, fast_linear_update_batch,
+from .kalman import (CovarianceForm, LinearUpdateBatch, fast_y, check_linearization, fast_linear_update_batch,
                      linear_update_batch, measurement_batch)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
@@ -65,7 +65,7 @@ class GSFStep:
     R: np.ndarray  #: R_i = R + Omega_i (M, m, m) when linearized; the shared R (m, m) for a linear sensor
 
 
-def _check_mixture_pair(prior: GaussianMixture, meas) -> None:
+def check_mixture_pair(prior: GaussianMixture, meas) -> None:
     if not isinstance(prior, GaussianMixture):
         fix = (": a Gaussian prior takes the Kalman update, kalman_step (update='kalman' in run_filter), or make "
                "it a one-component mixture GaussianMixture([1.0], [g.mean], [g.cov])" if isinstance(prior, Gaussian)
@@ -123,9 +123,9 @@ def gsf_step(
     ValueError
         As :func:`gsf_update`.
     """
-    _check_mixture_pair(prior_mixture, meas)
+    check_mixture_pair(prior_mixture, meas)
     check_linearization(meas, linearization)
-    yv = _fast_y(y, meas)
+    yv = fast_y(y, meas)
     b = None
     if type(meas) is LinearMeasurement and covariance_form == "joseph":  # the batched kernels, unguarded
         C, R = meas.C, meas.R
@@ -234,7 +234,7 @@ def gsf_update_batch(prior_mixture: GaussianMixture, meas, Y, *, linearization: 
         On mismatched shapes, non-finite ``Y``, or an innovation covariance
         that is not positive definite.
     """
-    _check_mixture_pair(prior_mixture, meas)
+    check_mixture_pair(prior_mixture, meas)
     Yv = as_measurement_batch(Y, meas.dim_meas)
     C, R, offsets = component_models(prior_mixture.means, prior_mixture.covs, meas, linearization, unscented_params)
     _, covs, means, loglik, maha = measurement_batch(prior_mixture.means, prior_mixture.covs, C, R, Yv,

@@ -25,8 +25,8 @@ import numpy as np
 from scipy.special import logsumexp
 
 from .._validation import check_rng
-from ..types.gaussian import Gaussian, GaussianMixture, _gaussian_logpdf
-from .gsf import _check_mixture_pair
+from ..types.gaussian import Gaussian, GaussianMixture, gaussian_logpdf
+from .gsf import check_mixture_pair
 from .kalman import innovation_covariance
 from ..linalg import psd_factor
 from ..models.nonlinear import NonlinearMeasurement, component_models, per_component
@@ -54,7 +54,7 @@ def check_noise(noise, m: int) -> GaussianMixture | None:
 
 def check_sensor(prior: GaussianMixture, meas, noise=None) -> GaussianMixture | None:
     """Check the (prior, meas, noise) triple; returns the validated noise."""
-    _check_mixture_pair(prior, meas)
+    check_mixture_pair(prior, meas)
     return check_noise(noise, meas.dim_meas)
 
 
@@ -192,7 +192,7 @@ class GSFLogits:
     def __call__(self, Y: np.ndarray) -> np.ndarray:
         """Log weights (T, M) at measurements Y (T, m)."""
         M, K = self.log_prior.shape[0], self.log_noise_weights.shape[0]
-        ll = _gaussian_logpdf(Y, self.means, self.covs, "innovation covariance C_i P_i C_i^T + R_i")
+        ll = gaussian_logpdf(Y, self.means, self.covs, "innovation covariance C_i P_i C_i^T + R_i")
         if K == 1:  # Gaussian noise: nothing to sum over (log pi_1 = 0)
             return ll.reshape(-1, M) + self.log_prior
         ll = logsumexp(ll.reshape(-1, M, K) + self.log_noise_weights, axis=2)

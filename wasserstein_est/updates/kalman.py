@@ -38,7 +38,7 @@ from scipy.linalg import solve_triangular
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from .._validation import PSD_RTOL, as_measurement_batch, check_array, freeze
-from ..types.gaussian import Gaussian, GaussianMixture, _LOG_2PI
+from ..types.gaussian import Gaussian, GaussianMixture, LOG_2PI
 from ..linalg import chol_logdet, chol_solve, cholesky_or_raise, psd_factor, symmetric_part
 from ..models.measurement import LinearMeasurement
 from ..models.dynamics import LinearDynamics
@@ -206,7 +206,7 @@ def linear_update_batch(
             f"y is beyond float64's reach: its squared Mahalanobis distance to the nearest component overflows "
             f"(|y - C x| / sigma above ~1e154; max |y| = {float(np.max(np.abs(y))):.3g})"
         )
-    rel = -0.5 * (delta + chol_logdet(L) + m * _LOG_2PI)
+    rel = -0.5 * (delta + chol_logdet(L) + m * LOG_2PI)
     loglik = rel - 0.5 * maha_r
     with np.errstate(over="ignore", invalid="ignore"):
         post_means = means + np.einsum("ijk,ik->ij", gains, nu)
@@ -237,12 +237,12 @@ def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: 
     those of :func:`linear_update_batch` with ``M = 1`` (equal to round-off): the nearest
     component is the only one, so the relative Mahalanobis distance is zero and the weights'
     reach test is void.
-    It is :func:`_fast_covariance_part` followed by :func:`_fast_mean_part`.
+    It is :func:`fast_covariance_part` followed by :func:`fast_mean_part`.
     """
     C = meas.C
     with np.errstate(all="ignore"):
-        part = _fast_covariance_part(cov, C, meas.R, covariance_form, meas.R_factor)
-        moved = None if part is None else _fast_mean_part(mean, y, C, part)
+        part = fast_covariance_part(cov, C, meas.R, covariance_form, meas.R_factor)
+        moved = None if part is None else fast_mean_part(mean, y, C, part)
     if moved is None:
         return None
     post_mean, nu, loglik = moved
@@ -255,7 +255,7 @@ class _CovariancePart(NamedTuple):
     The Kalman covariance recursion does not see the data, so a run whose
     prior covariance repeats bit for bit (a time-invariant model whose Riccati
     recursion has reached its floating-point fixed point or cycle) may reuse
-    this part and compute only :func:`_fast_mean_part`: the numbers are those
+    this part and compute only :func:`fast_mean_part`: the numbers are those
     of a recomputation, bit for bit.
     """
 
@@ -267,7 +267,7 @@ class _CovariancePart(NamedTuple):
     log_norm: float  #: log det S + m log(2 pi)
 
 
-def _fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
+def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
     ``R_factor`` is :attr:`LinearMeasurement.R_factor` (factored once per sensor; factored here when
@@ -293,7 +293,7 @@ def _fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _Co
     if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
         return None
     _check_standard_form(post_cov[None])
-    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * LOG_2PI
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
 
 
@@ -330,7 +330,7 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
     post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
     if not math.isfinite(post_cov.sum()):  # a non-finite gain makes the posterior non-finite too
         return None
-    log_norm = _log_det_factor(L.diagonal().tolist()) + m * _LOG_2PI
+    log_norm = _log_det_factor(L.diagonal().tolist()) + m * LOG_2PI
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
 
 
@@ -359,10 +359,10 @@ def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
         return None
     post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
     return _CovariancePart(freeze(post_cov), freeze(k)[:, None], freeze(np.array([[s]])), None,
-                           math.log(s) + _LOG_2PI)
+                           math.log(s) + LOG_2PI)
 
 
-def _fast_mean_part(mean, y, C, part: _CovariancePart):
+def fast_mean_part(mean, y, C, part: _CovariancePart):
     r"""``(post_mean, innovation, log_likelihood)`` of the kernel given its covariance part, or None.
 
     .. math:: \nu = y - C x, \quad x^+ = x + K \nu, \quad
@@ -414,7 +414,7 @@ def check_linearization(meas, linearization) -> None:
         raise ValueError(f"linearization must be one of {', '.join(LINEARIZATIONS)}; got {linearization!r}")
 
 
-def _fast_y(y, meas) -> np.ndarray:
+def fast_y(y, meas) -> np.ndarray:
     """``meas.check_y(y)``, skipped (same value) for a finite float64 vector of the right length."""
     if (type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (meas.dim_meas,)
             and math.isfinite(y[0] if y.shape[0] == 1 else y.sum())):  # a finite sum: every entry finite
@@ -422,7 +422,7 @@ def _fast_y(y, meas) -> np.ndarray:
     return meas.check_y(y)
 
 
-def _check_pair(prior: Gaussian, meas, *, allow_nonlinear: bool = False) -> None:
+def check_gaussian_pair(prior: Gaussian, meas, *, allow_nonlinear: bool = False) -> None:
     if not isinstance(prior, Gaussian):
         fix = (": a mixture prior takes the Gaussian sum filter, gsf_step (update='gsf' in run_filter)"
                if isinstance(prior, GaussianMixture) else "")
@@ -479,9 +479,9 @@ def kalman_step(
 
 def _checked_fast_update(prior, meas, y, covariance_form, linearization):
     """The argument checks of :func:`kalman_step`; returns (validated y, the kernel's result or None)."""
-    _check_pair(prior, meas, allow_nonlinear=True)
+    check_gaussian_pair(prior, meas, allow_nonlinear=True)
     check_linearization(meas, linearization)
-    yv = _fast_y(y, meas)
+    yv = fast_y(y, meas)
     if covariance_form not in ("joseph", "standard"):
         raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
     if type(meas) is not LinearMeasurement:
@@ -583,7 +583,7 @@ def kalman_gain(prior: Gaussian, meas: LinearMeasurement) -> np.ndarray:
         On mismatched dimensions, or an innovation covariance
         :math:`C P C^T + R` that is not positive definite.
     """
-    _check_pair(prior, meas)
+    check_gaussian_pair(prior, meas)
     return kalman_gains(prior.cov[None], meas.C, meas.R, name="innovation covariance C P C^T + R")[0]
 
 
@@ -616,7 +616,7 @@ def gain_update(prior: Gaussian, meas: LinearMeasurement, y, H) -> Gaussian:
         On mismatched shapes, non-finite ``y`` or ``H``, or a result that
         overflows float64.
     """
-    _check_pair(prior, meas)
+    check_gaussian_pair(prior, meas)
     yv = meas.check_y(y)
     Hm = check_array(H, "H", shape=(meas.dim_state, meas.dim_meas))
     with np.errstate(over="ignore", invalid="ignore"):
@@ -660,7 +660,7 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
     z = np.linalg.solve(L, np.transpose(nu, (1, 2, 0)))  # (M, m, T)
     maha = np.sum(z**2, axis=1).T  # (T, M)
     m = C.shape[-2]
-    loglik = -0.5 * (maha + chol_logdet(L)[None] + m * _LOG_2PI)
+    loglik = -0.5 * (maha + chol_logdet(L)[None] + m * LOG_2PI)
     with np.errstate(over="ignore", invalid="ignore"):
         post_means = means[None] + np.einsum("ijk,tik->tij", gains, nu)
     _check_finite_update("the posterior mean", post_means)
@@ -692,7 +692,7 @@ def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unsce
         On mismatched shapes, non-finite ``Y``, or an innovation covariance
         that is not positive definite.
     """
-    _check_pair(prior, meas, allow_nonlinear=True)
+    check_gaussian_pair(prior, meas, allow_nonlinear=True)
     Yv = as_measurement_batch(Y, meas.dim_meas)
     C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization, unscented_params)
     _, covs, means, _, _ = measurement_batch(prior.mean[None], prior.cov[None], C, R, Yv, offsets=offsets,
@@ -797,12 +797,12 @@ def _diffuse_row(b: DiffuseBelief, c: np.ndarray, v: float):
         Ps = J @ Ps @ J.T + np.outer(K, K) + (g * g * f_inf / kappa) * np.outer(e, e)
         Q, _ = np.linalg.qr(a[:, None], mode="complete")
         A = A @ Q[:, 1:]
-        loglik = -0.5 * (_LOG_2PI + math.log(kappa) + math.log(denom) + v * v / denom / kappa)
+        loglik = -0.5 * (LOG_2PI + math.log(kappa) + math.log(denom) + v * v / denom / kappa)
     else:
         K = Ms / f_s
         J = np.eye(n) - np.outer(K, c)
         Ps = J @ Ps @ J.T + np.outer(K, K)
-        loglik = -0.5 * (_LOG_2PI + math.log(f_s) + v * v / f_s)
+        loglik = -0.5 * (LOG_2PI + math.log(f_s) + v * v / f_s)
     return DiffuseBelief(b.mean + K * v, A, symmetric_part(Ps), kappa), loglik
 
 
@@ -1136,7 +1136,7 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
         S = np.where(ok[:, None, None], S, np.eye(m))
         L = np.where(ok[:, None, None], L, np.eye(m))
     gains = np.swapaxes(stack_cho_solve(L, np.swapaxes(PCt, -1, -2), S), -1, -2)
-    log_norm = chol_logdet(L) + m * _LOG_2PI
+    log_norm = chol_logdet(L) + m * LOG_2PI
     return CovariancePartBatch(S, L, log_norm, gains, joseph_gram(covs, gains, C, R_factor), ok)
 
 
@@ -1164,7 +1164,7 @@ def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
         St[:, :, ~ok] = Lt[:, :, ~ok] = np.eye(m)[:, :, None]
         diag = np.diagonal(Lt).T
     gains_t = _back_t(Lt, _forward_t(Lt, CPt)).transpose(1, 0, 2)  # (n, m, K) = (S^-1 C P)^T = P C^T S^-1
-    log_norm = 2.0 * np.log(diag).sum(axis=0) + m * _LOG_2PI
+    log_norm = 2.0 * np.log(diag).sum(axis=0) + m * LOG_2PI
     LPt = _cholesky_t(Pt)
     okP = (np.diagonal(LPt) > 0.0).all(axis=1)
     if not okP.all():  # singular P_k: the eigendecomposition factor
@@ -1228,7 +1228,7 @@ def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
     post_covs = gram(LP - gains[:, :, None] * cL[:, None, :])
     if r > 0.0:
         post_covs += r * gains[:, :, None] * gains[:, None, :]
-    return CovariancePartBatch(s[:, None, None], s, np.log(s) + _LOG_2PI, gains, symmetric_part(post_covs), ok)
+    return CovariancePartBatch(s[:, None, None], s, np.log(s) + LOG_2PI, gains, symmetric_part(post_covs), ok)
 
 
 def mean_part_batch(means: np.ndarray, Y: np.ndarray, C: np.ndarray, part: CovariancePartBatch):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..types.gaussian import GaussianMixture
-from .gsf import _check_mixture_pair, bayes_log_weights
+from .gsf import check_mixture_pair, bayes_log_weights
 from .kalman import check_linearization, linear_update_batch
 from ..models.nonlinear import component_models, innovation_residual, per_component
 from .reduction import reduce_mixture
@@ -94,7 +94,7 @@ def mixture_noise_update(
     >>> step.posterior.n_components, step.posterior.weights.round(4).tolist()
     (2, [0.8471, 0.1529])
     """
-    _check_mixture_pair(prior_mixture, meas)
+    check_mixture_pair(prior_mixture, meas)
     check_linearization(meas, linearization)
     if prune_below != 0.0 and max_components is None:
         raise ValueError(

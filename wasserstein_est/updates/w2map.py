@@ -111,7 +111,8 @@ from scipy.special import gammaincinv
 from .._validation import check_array, check_rng
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import W2MapFallbackWarning
-from .joint_sampling import (GSFLogits, GSFMap, as_mixture, check_sensor, draw_joint, predict_measurement,
+from .w2map_features import map_features, quadratic_features, quadratic_size, softmax
+from .joint_sampling import (GSFMap, as_mixture, check_sensor, draw_joint, predict_measurement,
                              simulate_measurements)
 
 MAP_CLASSES = ("gsf", "affine", "joint")
@@ -159,31 +160,6 @@ def clip_norm(n: int) -> float:
     return float(np.sqrt(2.0 * gammaincinv(0.5 * n, 1.0 - CLIP_TAIL)))  # chi2.ppf(q, n) = 2 P^-1(n/2, q)
 
 
-def quadratic_size(m: int) -> int:
-    """Length of the quadratic feature vector [1, y, y_k y_l (k <= l)]."""
-    return 1 + m + m * (m + 1) // 2
-
-
-def quadratic_features(Ys: np.ndarray) -> np.ndarray:
-    """[1, y, y_k y_l (k <= l)] of scaled measurements Ys (T, m) -> (T, 1 + m + m(m+1)/2)."""
-    k, l = np.triu_indices(Ys.shape[1])
-    return np.hstack([np.ones((Ys.shape[0], 1)), Ys, Ys[:, k] * Ys[:, l]])
-
-
-def poly_features(D: np.ndarray, degree: int) -> np.ndarray:
-    """u(d) = [1, d] (degree 1) or [1, d, d_k d_l] (degree 2) of D (T, m)."""
-    if degree == 1:
-        return np.hstack([np.ones((D.shape[0], 1)), D])
-    return quadratic_features(D)
-
-
-def map_features(W: np.ndarray, Ys: np.ndarray, centres: np.ndarray, degree: int) -> np.ndarray:
-    r"""Features :math:`\phi(y) = [w_i(y)\,u(y_s - c_i)]_i` (T, K |u|) with centres c_i (K, m)."""
-    T, K = W.shape
-    U = poly_features((Ys[:, None, :] - centres[None]).reshape(T * K, -1), degree).reshape(T, K, -1)
-    return (W[:, :, None] * U).reshape(T, -1)
-
-
 @dataclass(frozen=True)
 class _Scaling:
     """x = xc + xs * x_s (one scalar xs), y = yc + ys * y_s (per coordinate)."""
@@ -216,12 +192,6 @@ class _QuadraticLogits:
 
     def __call__(self, Y):
         return quadratic_features(self.scaling.y(Y)) @ self.W
-
-
-def _softmax(logits: np.ndarray) -> np.ndarray:
-    z = logits - np.max(logits, axis=1, keepdims=True)
-    w = np.exp(z)
-    return w / w.sum(axis=1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -263,7 +233,7 @@ class W2Map:
     def _weights(self, Y):
         if self.logits is None:
             return np.ones((Y.shape[0], 1))
-        return _softmax(self.logits(Y))
+        return softmax(self.logits(Y))
 
     def _points(self, y):
         m = self.centres.shape[1]
@@ -356,11 +326,6 @@ def lstsq_fit(Phi: np.ndarray, Xs: np.ndarray, ridge: float, target: np.ndarray 
         B = np.vstack([B, np.zeros((p, Xs.shape[1]))])
     coef = scipy.linalg.lstsq(A, B, lapack_driver="gelsd")[0]
     return target + coef / norm[:, None]
-
-
-def gain_features(W: np.ndarray, Ys: np.ndarray) -> np.ndarray:
-    r"""Uncentred features :math:`\phi(y) = [w_i(y)\,[1, y_s]]_i` (T, K (1 + m)) of the "joint" class."""
-    return map_features(W, Ys, np.zeros((W.shape[1], Ys.shape[1])), 1)
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@ A trial draws (or reads) the truth and observations in DAPPER's layout
 (:mod:`.truth`), then runs each method as DAPPER runs a ``da_method``: the initial
 ensemble drawn from the setting's :math:`\mathcal N(x_0, \sigma_0^2 I)`, one forecast of
 ``dko`` RK4 steps and one analysis per observation
-(:func:`~wasserstein_est.filtering.loop.run_filter` with an
-:class:`~wasserstein_est.types.ensemble.Ensemble`), and scores the analyses after the
+(:func:`~wasserstein_est.run_filter` with an
+:class:`~wasserstein_est.Ensemble`), and scores the analyses after the
 burn-in (:mod:`.stats`); the particle filter's analysis is scored before resampling (its
 importance-weighted forecast), as DAPPER's ``PartFilt`` assesses it.  A run that raises is recorded with its error and counted as
 lost track.

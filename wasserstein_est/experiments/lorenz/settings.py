@@ -18,9 +18,9 @@ and the statistics averaged over the analyses with :math:`t = k\,dt >` burn-in (
 as ``Chronology.masko``).
 
 A method is an entry ``name -> (update, options)``: ``update`` is a name of
-:data:`wasserstein_est.filtering.loop.UPDATES`, the options are the update's keyword
+:data:`~wasserstein_est.UPDATES`, the options are the update's keyword
 arguments, plus ``radius`` (the Gaspari-Cohn localization radius, turned into a
-:class:`~wasserstein_est.updates.ensemble.localization.Localization` on the setting's
+:class:`~wasserstein_est.Localization` on the setting's
 geometry).  :data:`TUNED` holds the default options per setting, method and ensemble
 size N: chosen on three tuning truths and measured on held-out ones
 (``benchmarks/lorenz_heldout.py``); an N not in the table takes the nearest one's.

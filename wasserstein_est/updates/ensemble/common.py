@@ -21,8 +21,8 @@ from ...linalg import cholesky_or_raise
 from ...models.measurement import LinearMeasurement
 from ...models.nonlinear import NonlinearMeasurement
 from ...types.ensemble import Ensemble
+from ...types.gaussian import LOG_2PI
 
-_LOG_2PI = np.log(2.0 * np.pi)
 
 #: Effective sample size below which (in units of N_eff = 1 + DEGENERATE_TOL) a weight vector is
 #: recorded as degenerate: all but round-off of the weight sits on one member.
@@ -90,7 +90,7 @@ def log_likelihoods(L: np.ndarray, Dw: np.ndarray) -> np.ndarray:
     r"""Per-member :math:`\log \mathcal N(y; h(x_j), L L^T)` from whitened innovations Dw (N, m)."""
     m = Dw.shape[1]
     logdet = 2.0 * np.sum(np.log(np.diag(L)))
-    return -0.5 * (np.einsum("ij,ij->i", Dw, Dw) + logdet + m * _LOG_2PI)
+    return -0.5 * (np.einsum("ij,ij->i", Dw, Dw) + logdet + m * LOG_2PI)
 
 
 def bayes_weights(prior: Ensemble, loglik: np.ndarray) -> tuple[np.ndarray, float, str]:

@@ -30,7 +30,7 @@ import numpy as np
 
 from ...types.ensemble import Ensemble
 from .common import (EnsembleStep, check_pair, check_positive, generator, inflate, innovations, mean_preserving_rotation,
-                     noise_factor, observe, whiten, _LOG_2PI)
+                     noise_factor, observe, whiten, LOG_2PI)
 from .localization import Localization
 
 VARIANTS = ("sqrt", "pertobs")
@@ -43,7 +43,7 @@ def _gaussian_evidence(Yw: np.ndarray, dw: np.ndarray, L: np.ndarray) -> float:
     Ls = np.linalg.cholesky(S)
     z = np.linalg.solve(Ls, dw)
     logdet = 2.0 * np.sum(np.log(np.diag(Ls))) + 2.0 * np.sum(np.log(np.diag(L)))
-    return float(-0.5 * (z @ z + logdet + m * _LOG_2PI))
+    return float(-0.5 * (z @ z + logdet + m * LOG_2PI))
 
 
 def sqrt_transform(Yw: np.ndarray, dw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -157,7 +157,7 @@ def rejuvenate(Xa: np.ndarray, A_f: np.ndarray, h: float, gen: np.random.Generat
     return Xa + h * xi
 
 
-def _check_options(method, epsilon, rejuvenation, second_order, localization, n, m, R):
+def check_etpf_options(method, epsilon, rejuvenation, second_order, localization, n, m, R):
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
     eps = check_positive(epsilon, "epsilon")
@@ -284,7 +284,7 @@ def etpf_update(prior: Ensemble, meas, y, *, method: str = "exact", epsilon: flo
     """
     yv = check_pair(prior, meas, y)
     R = meas.R
-    eps, h = _check_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
+    eps, h = check_etpf_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
     return transport_analysis(prior, meas, yv, noise_factor(R), method=method, epsilon=eps, rejuvenation=h,
                               second_order=second_order, localization=localization,
                               gen=generator(rng) if h > 0 else None)

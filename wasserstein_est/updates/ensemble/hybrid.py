@@ -21,7 +21,7 @@ import numpy as np
 from ...types.ensemble import Ensemble
 from .common import EnsembleStep, check_pair, check_positive, generator, noise_factor
 from .enkf import enkf_update, kalman_analysis
-from .etpf import _check_options, transport_analysis
+from .etpf import check_etpf_options, transport_analysis
 from .localization import Localization
 
 
@@ -67,7 +67,7 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float = 0.5, inflatio
     if a > 1:
         raise ValueError(f"alpha must be in [0, 1] (the ETPF's share of the likelihood); got {alpha!r}")
     R = meas.R
-    eps, h = _check_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
+    eps, h = check_etpf_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
     gen = generator(rng)
     if a == 0.0:
         return enkf_update(prior, meas, yv, inflation=inflation, rotate=rotate, localization=localization, rng=gen)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..._validation import check_array, freeze
-from ...types.gaussian import _Frozen
+from ...types.gaussian import Frozen
 
 #: c = GC_SCALE * radius (DAPPER's ``dist2coeff``; sqrt(10/3) = 1.826 in Gaspari-Cohn's own scaling).
 GC_SCALE = 1.82
@@ -70,7 +70,7 @@ def pairwise_distances(A: np.ndarray, B: np.ndarray, domain=None) -> np.ndarray:
     return np.sqrt(np.sum(diff**2, axis=-1))
 
 
-class Localization(_Frozen):
+class Localization(Frozen):
     r"""Gaspari-Cohn localization between state sites and observation sites.
 
     Parameters

@@ -82,7 +82,7 @@ Departures from the authors' ``Frank_Wolfe.m``
   covariance's scale (measured on d = 3 ... 10: 6-19 steps at rho = 0.1-1, 50-430 at 10, 800-2500 at 100,
   and more than 10^4 from 1e3 on); a problem whose measured rate cannot reach the tolerance within
   ``max_iter`` is stopped early with status ``"max_iter"`` (and a valid certificate) instead of running to
-  the limit.  Callers must not use such an answer: :func:`~wasserstein_est.updates.robust.update.wdr_update`
+  the limit.  Callers must not use such an answer: :func:`~wasserstein_est.wdr_update`
   falls back to the SDP or raises.
 - Backends: the NumPy iteration, and the same iteration compiled by Numba
   (:mod:`wasserstein_est.updates.robust._fw_numba`, when installed; the filter loops use it), which a small
@@ -673,7 +673,7 @@ def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, 
                      {"total": time.perf_counter() - t0})
 
 
-def _batched_newton(fun, lo, hi, x, xtol, active):
+def batched_newton(fun, lo, hi, x, xtol, active):
     """:func:`_safeguarded_newton` on arrays (B,): every entry is an independent decreasing scalar function."""
     lo, hi, x = lo.copy(), hi.copy(), x.copy()
     todo = active.copy()
@@ -794,7 +794,7 @@ def _batch_oracle(Sig, n, G, rho, tr_xx, active):
         dphi = -2.0 * np.sum(w / (t[:, None] + delta), axis=1)
         return 1.0 / rho_s - phi**-0.5, 0.5 * phi**-1.5 * dphi
 
-    t = _batched_newton(secular, lo, hi, lo, 4 * np.finfo(float).eps * hi, active)
+    t = batched_newton(secular, lo, hi, lo, 4 * np.finfo(float).eps * hi, active)
     c = lam / (t[:, None] + delta)
     c0 = c[:, r] if block else np.zeros(B)
     e = np.concatenate([np.repeat(-c0[:, None], r, axis=1), c[:, :r]], axis=1)
@@ -880,7 +880,7 @@ def _batch_exact_alpha(S, E, n, todo):
     interior = todo & (s1_ < 0) & (s0_ > 0)
     alpha = np.where(s1_ >= 0, 1.0, 0.0)
     if interior.any():
-        alpha = np.where(interior, _batched_newton(slope, zeros, ones, zeros, 1e-15, interior), alpha)
+        alpha = np.where(interior, batched_newton(slope, zeros, ones, zeros, 1e-15, interior), alpha)
     return np.where(todo, alpha, 0.0)
 
 

@@ -44,7 +44,7 @@ from scipy.optimize import brentq
 from ..._validation import check_array, check_covariance
 from ...types.gaussian import Gaussian
 from ...errors import SolverFailedError, WDRFallbackWarning
-from ..kalman import _check_pair, kalman_step
+from ..kalman import check_gaussian_pair, kalman_step
 from ...linalg import cholesky_or_raise, symmetric_part
 from .frank_wolfe import DEFAULT_MAX_ITER, DEFAULT_TOL, check_fw_options, check_nonnegative, solve_checked
 
@@ -170,7 +170,7 @@ def wdr_update(
         ``"sdp"`` (default) solves the SDP instead, warns with
         :class:`~wasserstein_est.errors.WDRFallbackWarning` and sets ``status`` to ``"sdp fallback"``
         (``extras["frank_wolfe"]`` keeps the gap and iterations); ``"raise"`` raises
-        :class:`~wasserstein_est.errors.SolverFailedError`.  An unconverged answer is never returned.
+        :class:`~wasserstein_est.SolverFailedError`.  An unconverged answer is never returned.
 
     Returns
     -------
@@ -202,7 +202,7 @@ def wdr_update(
     >>> robust.status, bool(np.trace(robust.posterior.cov) > np.trace(kf.cov))
     ('optimal', True)
     """
-    _check_pair(prior, meas)
+    check_gaussian_pair(prior, meas)
     yv = meas.check_y(y)
     rho_f = check_nonnegative(rho, "rho", "the W2 radius")
     opts = check_wdr_options(method, {"tol": tol, "max_iter": max_iter, "step": step, "warm_start": warm_start,
@@ -218,7 +218,7 @@ def wdr_update(
 def wdr_step(x, mu, Sigma, y, rho: float, method: str, opts: dict, G_warm, unconverged: str) -> RobustStep:
     r"""The WKF update on validated arrays: the nominal joint ``mu``, ``Sigma`` (positive definite) and ``y``.
 
-    No checks (for loops that built the arrays themselves, e.g. :func:`~wasserstein_est.filtering.loop.run_filter`);
+    No checks (for loops that built the arrays themselves, e.g. :func:`~wasserstein_est.run_filter`);
     see :func:`wdr_update` for the parameters (``opts`` from :func:`check_wdr_options`).
 
     Returns
@@ -341,7 +341,7 @@ def kl_inflation_batch(P: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
     ValueError
         If ``c`` does not broadcast to ``(B,)``.
     """
-    from .frank_wolfe import _batched_newton
+    from .frank_wolfe import batched_newton
 
     p, U = np.linalg.eigh(P)
     B = P.shape[0]
@@ -353,7 +353,7 @@ def kl_inflation_batch(P: np.ndarray, c) -> tuple[np.ndarray, np.ndarray]:
         return c - np.sum(a / (1.0 - a) + np.log1p(-a), axis=1), -np.sum(ratio * a / (1.0 - a) ** 2, axis=1)
 
     active = c > 0
-    u = _batched_newton(neg_excess, np.zeros(B), np.full(B, 1.0 - 1e-16), np.zeros(B), 1e-17, active)
+    u = batched_newton(neg_excess, np.zeros(B), np.full(B, 1.0 - 1e-16), np.zeros(B), 1e-17, active)
     theta = np.where(active, u / p[:, -1], 0.0)
     V = (U * (p / (1.0 - theta[:, None] * p))[:, None, :]) @ np.swapaxes(U, 1, 2)
     return symmetric_part(V), theta
@@ -382,7 +382,7 @@ def kl_robust_update(prior: Gaussian, meas, y, c: float) -> RobustStep:
         On mismatched dimensions, a bad ``y``, a negative or non-finite
         ``c``, or a prior covariance that is not positive definite.
     """
-    _check_pair(prior, meas)
+    check_gaussian_pair(prior, meas)
     c_f = check_nonnegative(c, "c", "the relative-entropy tolerance")
     if np.linalg.eigvalsh(prior.cov)[0] <= 0:
         raise ValueError("prior.cov must be positive definite for the KL-robust update; it is singular")
