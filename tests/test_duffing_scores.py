@@ -129,7 +129,7 @@ def test_cli_log_file_progress_table_and_version(tmp_path, capsys):
     assert "\r" not in cap.err and "trials done 2/2" in cap.err
     assert cap.out.splitlines()[0].startswith("filter ")
     assert "Paired differences to the GSF over 2 trial(s)" in cap.out
-    assert "the README's campaign is 100: wasserstein-est duffing --trials 100" in cap.out
+    assert "the documented campaign (docs/duffing.md) is 100: wasserstein-est duffing --trials 100" in cap.out
     import wasserstein_est
 
     saved = json.loads((out / "config.json").read_text())

@@ -121,7 +121,7 @@ def _parse_filters(text: str) -> tuple[str, ...]:
     return names
 
 
-#: Default trials of ``wasserstein-est duffing`` and the size of the README's campaign.
+#: Default trials of ``wasserstein-est duffing`` and the size of the documented campaign (docs/duffing.md).
 DEFAULT_TRIALS = 8
 README_TRIALS = 100
 
@@ -345,7 +345,7 @@ def _cmd_duffing(args) -> int:
                     f"(the trials are kept in {args.out}/trials.jsonl)")
     print(format_summary(summary))
     if args.trials < README_TRIALS:
-        print(f"(this is {args.trials} trial(s); the README's campaign is {README_TRIALS}: "
+        print(f"(this is {args.trials} trial(s); the documented campaign (docs/duffing.md) is {README_TRIALS}: "
               f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
     print(f"results in {args.out}: config.json, trials.jsonl, metrics.csv, summary.json, README.md, "
           f"{', '.join(FIGURES)}")
@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     duf.add_argument("--em-init", choices=["belief", "kmeans"], default=d.em_init,
                      help="EM start of the mixture filters' Monte Carlo prediction: kmeans (default, scikit-learn's) "
                      "or belief (the moments of each belief component's propagated samples; faster, and it changes "
-                     "nGSF's results, see the README)")
+                     "nGSF's results, see docs/duffing.md)")
     duf.add_argument("--em-backend", choices=["numpy", "sklearn"], default=d.em_backend,
                      help="EM implementation of the mixture fits: numpy (default; scikit-learn's algorithm and start, "
                      "batched over the components) or sklearn (scikit-learn's GaussianMixture, the reference; equal "
@@ -547,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "distance to it per step (default 0: off)")
     duf.add_argument("--trials", type=_positive_int, default=DEFAULT_TRIALS,
                      help=f"independent Monte Carlo trials (default {DEFAULT_TRIALS}: enough for the paired "
-                     f"nGSF - GSF RMSE interval to exclude 0; the README's campaign is {README_TRIALS})")
+                     f"nGSF - GSF RMSE interval to exclude 0; the documented campaign (docs/duffing.md) is {README_TRIALS})")
     duf.add_argument("--workers", type=_positive_int, default=None,
                      help="local worker processes (default: the available cores, at most --trials)")
     _add_campaign_options(duf, seed=d.seed)
