@@ -11,15 +11,15 @@ With the linear map :math:`x^+ = G x^- + H y` and the orthogonality condition
     P^+ &= (I - K C) P (I - K C)^T + K R K^T \quad (= P - K S K^T).
 
 For an arbitrary gain :math:`H` the posterior-error covariance is the Joseph
-form :math:`(I - HC) P (I - HC)^T + H R H^T`, which :func:`gain_update`
+form :math:`(I - HC) P (I - HC)^T + H R H^T`, which :func:`~wasserstein_est.gain_update`
 computes (nGSF's gains are not Kalman gains).
 
 The kernels work on stacks of components ``(M, n)``, ``(M, n, n)`` so that
 the Gaussian-sum update is the same code without a Python loop.  Two sets of
-them: :func:`linear_update_batch`, with every guard (rescaling, relative
+them: :func:`~wasserstein_est.updates.kalman.linear_update_batch`, with every guard (rescaling, relative
 Mahalanobis distances for far measurements, per-component sensors), and the
-unguarded batched kernels at the end of the module (:func:`covariance_part_batch`,
-:func:`mean_part_batch`, :func:`fast_linear_update_batch`), which mark what they
+unguarded batched kernels at the end of the module (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`,
+:func:`~wasserstein_est.updates.kalman.mean_part_batch`, :func:`~wasserstein_est.updates.kalman.fast_linear_update_batch`), which mark what they
 cannot take so that the callers send it to the guarded one.  For long stacks of
 small matrices those factor and solve by closed-form column recursions on the
 stack laid out entries-first (each entry of a factor one elementwise operation
@@ -59,7 +59,7 @@ class LinearUpdateBatch:
     means: np.ndarray  #: x_i + K_i (y - C x_i), (M, n)
     covs: np.ndarray  #: posterior covariances, (M, n, n)
     #: log_likelihoods minus the common offset -maha_r / 2 of the nearest component r, (M,);
-    #: accurate to round-off in the differences between components (see :func:`linear_update_batch`)
+    #: accurate to round-off in the differences between components (see :func:`~wasserstein_est.updates.kalman.linear_update_batch`)
     relative_log_likelihoods: np.ndarray | None = None
     log_likelihood_offset: float = 0.0  #: -maha_r / 2
 
@@ -167,7 +167,7 @@ def linear_update_batch(
     when given, replaces ``a - b`` in the innovations (angles wrapped).
 
     The log-likelihoods are also returned relative to the nearest component
-    (:func:`relative_mahalanobis`), which the mixture weights use.
+    (:func:`~wasserstein_est.updates.kalman.relative_mahalanobis`), which the mixture weights use.
 
     Raises
     ------
@@ -221,10 +221,10 @@ def linear_update_batch(
 
 
 #: The fast path of a single-Gaussian linear update runs only where every guard of
-#: :func:`linear_update_batch` is certainly silent: max |S| inside this range (no scaling is needed:
+#: :func:`~wasserstein_est.updates.kalman.linear_update_batch` is certainly silent: max |S| inside this range (no scaling is needed:
 #: the power-of-two scaling is exact, so the unscaled arithmetic gives the same numbers), S, P and R
 #: positive definite (Cholesky succeeds), and every result finite.  Anything else goes through
-#: :func:`linear_update_batch`, which raises its documented errors or returns the guarded result.
+#: :func:`~wasserstein_est.updates.kalman.linear_update_batch`, which raises its documented errors or returns the guarded result.
 _FAST_RANGE = (1e-140, 1e140)
 
 
@@ -233,11 +233,11 @@ def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: 
 
     Returns ``(post_mean, post_cov, gain, innovation, S, log_likelihood)``
     when the data are benign, else ``None`` (the caller then runs
-    :func:`linear_update_batch`, whose guards decide).  The formulas are
-    those of :func:`linear_update_batch` with ``M = 1`` (equal to round-off): the nearest
+    :func:`~wasserstein_est.updates.kalman.linear_update_batch`, whose guards decide).  The formulas are
+    those of :func:`~wasserstein_est.updates.kalman.linear_update_batch` with ``M = 1`` (equal to round-off): the nearest
     component is the only one, so the relative Mahalanobis distance is zero and the weights'
     reach test is void.
-    It is :func:`fast_covariance_part` followed by :func:`fast_mean_part`.
+    It is :func:`~wasserstein_est.updates.kalman.fast_covariance_part` followed by :func:`~wasserstein_est.updates.kalman.fast_mean_part`.
     """
     C = meas.C
     with np.errstate(all="ignore"):
@@ -255,7 +255,7 @@ class _CovariancePart(NamedTuple):
     The Kalman covariance recursion does not see the data, so a run whose
     prior covariance repeats bit for bit (a time-invariant model whose Riccati
     recursion has reached its floating-point fixed point or cycle) may reuse
-    this part and compute only :func:`fast_mean_part`: the numbers are those
+    this part and compute only :func:`~wasserstein_est.updates.kalman.fast_mean_part`: the numbers are those
     of a recomputation, bit for bit.
     """
 
@@ -270,7 +270,7 @@ class _CovariancePart(NamedTuple):
 def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
-    ``R_factor`` is :attr:`LinearMeasurement.R_factor` (factored once per sensor; factored here when
+    ``R_factor`` is :attr:`~wasserstein_est.LinearMeasurement.R_factor` (factored once per sensor; factored here when
     None).  Call under ``np.errstate(all="ignore")`` (a non-finite intermediate makes it decline; an
     underflow to zero is harmless).
     """
@@ -302,7 +302,7 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
 
     With :math:`G = C L_P`: :math:`S = G G^T + R` (a Gram product, exactly symmetric),
     :math:`K = P C^T S^{-1}` by the Cholesky factor of S, and
-    :math:`P^+ = F F^T`, :math:`F = [L_P - K G,\; K L_R]` as in :func:`joseph_covariance`.
+    :math:`P^+ = F F^T`, :math:`F = [L_P - K G,\; K L_R]` as in :func:`~wasserstein_est.updates.kalman.joseph_covariance`.
     """
     m, n = C.shape
     LP, info = dpotrf(cov, lower=1, clean=1)
@@ -468,7 +468,7 @@ def kalman_step(
     Raises
     ------
     ValueError
-        As :func:`kalman_update`.
+        As :func:`~wasserstein_est.kalman_update`.
     """
     yv, fast = _checked_fast_update(prior, meas, y, covariance_form, linearization)
     if fast is not None:
@@ -478,7 +478,7 @@ def kalman_step(
 
 
 def _checked_fast_update(prior, meas, y, covariance_form, linearization):
-    """The argument checks of :func:`kalman_step`; returns (validated y, the kernel's result or None)."""
+    """The argument checks of :func:`~wasserstein_est.kalman_step`; returns (validated y, the kernel's result or None)."""
     check_gaussian_pair(prior, meas, allow_nonlinear=True)
     check_linearization(meas, linearization)
     yv = fast_y(y, meas)
@@ -490,7 +490,7 @@ def _checked_fast_update(prior, meas, y, covariance_form, linearization):
 
 
 def _guarded_kalman_step(prior, meas, yv, covariance_form, linearization, unscented_params) -> KalmanStep:
-    """:func:`kalman_step` by :func:`linear_update_batch` (any sensor; its guards raise or rescale)."""
+    """:func:`~wasserstein_est.kalman_step` by :func:`~wasserstein_est.updates.kalman.linear_update_batch` (any sensor; its guards raise or rescale)."""
     C, R, offsets = component_models(prior.mean[None], prior.cov[None], meas, linearization, unscented_params)
     b = linear_update_batch(
         prior.mean[None],
@@ -521,7 +521,7 @@ def kalman_update(
     Parameters
     ----------
     prior, meas, y, covariance_form, linearization, unscented_params
-        As :func:`kalman_step`.
+        As :func:`~wasserstein_est.kalman_step`.
 
     Returns
     -------
@@ -594,7 +594,7 @@ def gain_update(prior: Gaussian, meas: LinearMeasurement, y, H) -> Gaussian:
 
     This is the posterior-error covariance of the linear map for any ``H``
     (the bracket of the paper's eq. (costi2)); with the Kalman gain it equals
-    :func:`kalman_update`.
+    :func:`~wasserstein_est.kalman_update`.
 
     Parameters
     ----------
@@ -637,7 +637,7 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
     The gains and posterior covariances do not depend on ``y``, so they are
     computed once; the innovations :math:`\nu_{ti} = y_t - C_i x_i - b_i`, the
     means and the log-likelihoods are batched over (T, M).  ``residual`` as in
-    :func:`linear_update_batch`.
+    :func:`~wasserstein_est.updates.kalman.linear_update_batch`.
 
     Returns
     -------
@@ -669,7 +669,7 @@ def measurement_batch(means, covs, C, R, Y, *, offsets=None, name="innovation co
 
 def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unscented",
                         unscented_params: dict | None = None) -> list[Gaussian]:
-    """:func:`kalman_update` for a batch of measurements ``Y`` (T, m): one posterior per row.
+    """:func:`~wasserstein_est.kalman_update` for a batch of measurements ``Y`` (T, m): one posterior per row.
 
     ``Y`` may also be stacked columns (T, m, 1), or (T,) for a 1-D sensor.
 
@@ -679,7 +679,7 @@ def kalman_update_batch(prior: Gaussian, meas, Y, *, linearization: str = "unsce
     meas : LinearMeasurement or NonlinearMeasurement
     Y : array-like (T, m)
     linearization, unscented_params
-        As in :func:`kalman_update`.
+        As in :func:`~wasserstein_est.kalman_update`.
 
     Returns
     -------
@@ -715,7 +715,7 @@ class DiffuseBelief:
     the diffuse part :math:`P_\infty = A A^T` (r columns, one fewer after each
     measurement row that sees it) and ``Ps`` the finite part.  Every update and
     prediction on it is exact at this finite :math:`\kappa` (no
-    :math:`1/\kappa` term is dropped); see :func:`diffuse_update`.
+    :math:`1/\kappa` term is dropped); see :func:`~wasserstein_est.updates.kalman.diffuse_update`.
     """
 
     mean: np.ndarray
@@ -850,7 +850,7 @@ def diffuse_predict(b: DiffuseBelief, dynamics, u=None) -> DiffuseBelief:
     return DiffuseBelief(mean, F @ b.A, symmetric_part(F @ b.Ps @ F.T + dynamics.Q), b.kappa)
 
 
-#: A Gaussian prior starts diffuse (:func:`run_diffuse_head`) when a whitened sensor row sees a prior
+#: A Gaussian prior starts diffuse (:func:`~wasserstein_est.updates.kalman.run_diffuse_head`) when a whitened sensor row sees a prior
 #: variance this many times its noise, or when the prior's variances span this ratio squared: the
 #: plain Kalman recursion loses ~eps x this ratio to cancellation (2.4 % at 1e16, 4e51 at 1e100).
 DIFFUSE_RATIO = 1e4
@@ -873,7 +873,7 @@ def diffuse_start(belief: Gaussian, meas) -> bool:
 
 @dataclass(frozen=True)
 class DiffuseHead:
-    """What :func:`run_diffuse_head` hands to the ordinary loop."""
+    """What :func:`~wasserstein_est.updates.kalman.run_diffuse_head` hands to the ordinary loop."""
 
     start: int  #: the first step the ordinary loop runs
     belief: Gaussian  #: its belief (the covariance is the finite part alone once the diffuse part is gone)
@@ -921,7 +921,7 @@ def run_diffuse_head(belief: Gaussian, dyn_at, meas_at, rows, us, update_first: 
 
 
 def _diffuse_predicted(b, dyn, u):
-    """:func:`diffuse_predict` with the checks and errors of the exact prediction (state dimension, ``u``, overflow)."""
+    """:func:`~wasserstein_est.updates.kalman.diffuse_predict` with the checks and errors of the exact prediction (state dimension, ``u``, overflow)."""
     dyn.check_state_dim(b.mean.shape[0])
     with np.errstate(over="ignore", invalid="ignore"):
         out = diffuse_predict(b, dyn, u)  # dyn.offset(u) validates u
@@ -935,7 +935,7 @@ def _diffuse_predicted(b, dyn, u):
 # ---------------------------------------------------------------------------------------------------------
 # Batched kernels on stacks of K components (the GSF's M components, the trials' B x M): validated arrays
 # in, no guards; every result comes with a mask ``ok`` of the components inside the benign range, and the
-# callers send the others through :func:`linear_update_batch` (which raises or returns its guarded result).
+# callers send the others through :func:`~wasserstein_est.updates.kalman.linear_update_batch` (which raises or returns its guarded result).
 # ---------------------------------------------------------------------------------------------------------
 
 #: Stacks of at least SMALL_STACK matrices of size up to SMALL_DIM are factored and solved by closed-form
@@ -977,9 +977,9 @@ def small_cholesky(S: np.ndarray) -> np.ndarray:
     .. math:: L_{jj} = \sqrt{S_{jj} - \textstyle\sum_{k<j} L_{jk}^2}, \quad
               L_{ij} = (S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}) / L_{jj} \quad (i > j),
 
-    on the stack laid out entries-first (m, m, K) (see :func:`gram`).  Call under
+    on the stack laid out entries-first (m, m, K) (see :func:`~wasserstein_est.updates.kalman.gram`).  Call under
     ``np.errstate(all="ignore")``: where S_k is not positive definite a diagonal entry is NaN or not
-    positive (see :func:`factor_ok`).
+    positive (see :func:`~wasserstein_est.updates.kalman.factor_ok`).
     """
     return np.ascontiguousarray(_cholesky_t(_entries_first(S)).transpose(2, 0, 1))
 
@@ -1041,7 +1041,7 @@ def _forward_t(Lt: np.ndarray, Bt: np.ndarray) -> np.ndarray:
 
 
 def stack_forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Z with L_k Z_k = B_k (L lower triangular): :func:`small_forward` or LAPACK, as :func:`~wasserstein_est.updates.kalman.stack_cholesky`."""
+    """Z with L_k Z_k = B_k (L lower triangular): :func:`~wasserstein_est.updates.kalman.small_forward` or LAPACK, as :func:`~wasserstein_est.updates.kalman.stack_cholesky`."""
     K, m, _ = L.shape
     return small_forward(L, B) if K >= SMALL_STACK and m <= SMALL_DIM else np.linalg.solve(L, B)
 
@@ -1065,11 +1065,11 @@ def psd_roots(P: np.ndarray) -> np.ndarray:
 
 
 def joseph_gram(covs: np.ndarray, gains: np.ndarray, C: np.ndarray, R_factor: np.ndarray) -> np.ndarray:
-    r"""The Joseph form of :func:`joseph_covariance` for a shared sensor, given :math:`L_R` (one per sensor).
+    r"""The Joseph form of :func:`~wasserstein_est.updates.kalman.joseph_covariance` for a shared sensor, given :math:`L_R` (one per sensor).
 
     :math:`F F^T` with :math:`F = [L_{P_k} - K_k (C L_{P_k}),\; K_k L_R]`; stacks (K, n, n),
     (K, n, m), one C (m, n) and :math:`L_R` (m, m).  Stacked products for short stacks, sums of
-    elementwise outer products for long ones (:func:`gram`); exactly symmetric either way.
+    elementwise outer products for long ones (:func:`~wasserstein_est.updates.kalman.gram`); exactly symmetric either way.
     """
     LP = psd_roots(covs)
     K, n, m = gains.shape
@@ -1141,7 +1141,7 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
 
 
 def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
-    """:func:`covariance_part_batch` for a long stack of small matrices, entries-first throughout.
+    """:func:`~wasserstein_est.updates.kalman.covariance_part_batch` for a long stack of small matrices, entries-first throughout.
 
     Every array is laid out (rows, columns, K), so that a product with the shared C is one BLAS call
     on (n, n K) and every entry of a factor, a solve or the Joseph form's Gram product is one
@@ -1215,7 +1215,7 @@ def _back_t(Lt: np.ndarray, Zt: np.ndarray) -> np.ndarray:
 
 
 def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
-    """:func:`covariance_part_batch` for a scalar sensor y = c^T x + n, n ~ N(0, r): elementwise, no solve."""
+    """:func:`~wasserstein_est.updates.kalman.covariance_part_batch` for a scalar sensor y = c^T x + n, n ~ N(0, r): elementwise, no solve."""
     K, n = covs.shape[:2]
     CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
     s = CP @ c + r  # S_k
@@ -1255,14 +1255,14 @@ def mean_part_batch(means: np.ndarray, Y: np.ndarray, C: np.ndarray, part: Covar
 
 def fast_linear_update_batch(means: np.ndarray, covs: np.ndarray, meas: LinearMeasurement, y: np.ndarray,
                              max_maha: float) -> LinearUpdateBatch | None:
-    r""":func:`linear_update_batch` (Joseph form, a linear sensor) by the batched kernels, or None.
+    r""":func:`~wasserstein_est.updates.kalman.linear_update_batch` (Joseph form, a linear sensor) by the batched kernels, or None.
 
-    The numbers are those of :func:`linear_update_batch` to round-off.  Its relative Mahalanobis
-    distances (:func:`relative_mahalanobis`) matter only for a measurement far from every component;
+    The numbers are those of :func:`~wasserstein_est.updates.kalman.linear_update_batch` to round-off.  Its relative Mahalanobis
+    distances (:func:`~wasserstein_est.updates.kalman.relative_mahalanobis`) matter only for a measurement far from every component;
     here, with the smallest squared distance :math:`d_r` below ``max_maha``, the differences
     :math:`d_i - d_r` are taken directly (error ~ eps * ``max_maha``).  None -- the caller then runs
-    :func:`linear_update_batch`, whose guards decide -- when a component leaves the kernel's range
-    (:func:`covariance_part_batch`), a result is not finite, or :math:`d_r \ge` ``max_maha``.
+    :func:`~wasserstein_est.updates.kalman.linear_update_batch`, whose guards decide -- when a component leaves the kernel's range
+    (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`), a result is not finite, or :math:`d_r \ge` ``max_maha``.
     """
     C = meas.C
     with np.errstate(all="ignore"):
