@@ -270,7 +270,7 @@ class _CovariancePart(NamedTuple):
 def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _CovariancePart | None:
     """The covariance, gain and innovation covariance of the kernel, or None outside its range.
 
-    ``R_factor`` is :attr:`~wasserstein_est.LinearMeasurement.R_factor` (factored once per sensor; factored here when
+    ``R_factor`` is the sensor's ``R_factor`` (:class:`~wasserstein_est.LinearMeasurement`; factored once per sensor; factored here when
     None).  Call under ``np.errstate(all="ignore")`` (a non-finite intermediate makes it decline; an
     underflow to zero is harmless).
     """
