@@ -27,6 +27,7 @@ from scipy.special import logsumexp
 from .._validation import check_rng
 from ..types.gaussian import Gaussian, GaussianMixture, gaussian_logpdf
 from .gsf import check_mixture_pair
+from .w2map_features import softmax
 from .kalman import innovation_covariance
 from ..linalg import psd_factor
 from ..models.nonlinear import NonlinearMeasurement, component_models, per_component
@@ -146,6 +147,17 @@ def _add_noise(meas, G, noise, gen):
     return Y
 
 
+def linearized_prediction(prior: GaussianMixture, meas, linearization: str = "unscented"):
+    """Per component the sensor's (linearized) C_i (M, m, n), R_i (M, m, m) and predicted measurement C_i x_i + b_i (M, m)."""
+    M = prior.n_components
+    C, R, offsets = component_models(prior.means, prior.covs, meas, linearization)
+    C, R = per_component(M, C, R)
+    pred = np.einsum("imn,in->im", C, prior.means)
+    if offsets is not None:
+        pred = pred + offsets
+    return C, R, pred
+
+
 @dataclass(frozen=True)
 class GSFLogits:
     r"""The GSF's unnormalized log weights :math:`\ell_i(y) = \log\lambda_i^- + \log p_i(y)` (eq. (lamu)).
@@ -169,12 +181,13 @@ class GSFLogits:
         ValueError
             If an innovation covariance is not positive definite.
         """
+        return cls.from_prediction(prior, *linearized_prediction(prior, meas, linearization), noise)
+
+    @classmethod
+    def from_prediction(cls, prior: GaussianMixture, C: np.ndarray, R: np.ndarray, pred: np.ndarray,
+                        noise=None) -> "GSFLogits":
+        """:meth:`build` from the per-component models and predicted measurements (:func:`linearized_prediction`)."""
         M = prior.n_components
-        C, R, offsets = component_models(prior.means, prior.covs, meas, linearization)
-        C, R = per_component(M, C, R)
-        pred = np.einsum("imn,in->im", C, prior.means)
-        if offsets is not None:
-            pred = pred + offsets
         S = innovation_covariance(prior.covs, C, R)  # (M, m, m)
         if noise is None:
             nm, nc, nw = np.zeros((1, pred.shape[1])), np.zeros((1, *S.shape[1:])), np.ones(1)
@@ -230,16 +243,11 @@ class GSFMap:
         """
         from .kalman import joseph_covariance
 
-        M = prior.n_components
-        C, R, offsets = component_models(prior.means, prior.covs, meas, linearization)
-        C, R = per_component(M, C, R)
-        pred = np.einsum("imn,in->im", C, prior.means)
-        if offsets is not None:
-            pred = pred + offsets
+        C, R, pred = linearized_prediction(prior, meas, linearization)
+        logits = GSFLogits.from_prediction(prior, C, R, pred, noise)  # checks S_i first, naming the component
         if noise is not None:
             pred = pred + noise.mean
             R = R + noise.cov
-        logits = GSFLogits.build(prior, meas, noise, linearization)  # checks S_i first, naming the component
         S = innovation_covariance(prior.covs, C, R)
         PCt = prior.covs @ np.swapaxes(C, 1, 2)  # (M, n, m)
         gains = np.swapaxes(np.linalg.solve(S, np.swapaxes(PCt, 1, 2)), 1, 2)  # P C^T S^-1 (S symmetric)
@@ -248,9 +256,7 @@ class GSFMap:
 
     def weights(self, Y: np.ndarray) -> np.ndarray:
         """Normalized GSF weights (T, M) at measurements Y (T, m)."""
-        ll = self.logits(Y)
-        w = np.exp(ll - np.max(ll, axis=1, keepdims=True))  # a softmax: the largest logit is finite
-        return w / w.sum(axis=1, keepdims=True)
+        return softmax(self.logits(Y))  # the largest logit is finite
 
     def __call__(self, Y: np.ndarray) -> np.ndarray:
         """The GSF posterior means (T, n) at measurements Y (T, m)."""
