@@ -72,6 +72,23 @@ def test_exact_coupling_equals_highs_lp(seed):
     np.testing.assert_allclose(T.sum(axis=0), 1 / 25, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_exact_coupling_with_negligible_weights_equals_highs_lp(seed):
+    # most members carry weights of 1e-300..1e-17 (left out of the LP); the optimum is HiGHS's on the full LP
+    rng = np.random.default_rng(seed + 20)
+    X = cloud(40, 3, seed)
+    w = 10.0 ** rng.uniform(-300, -17, size=40)
+    w[rng.choice(40, 6, replace=False)] = rng.dirichlet(np.ones(6))
+    w /= w.sum()
+    M = squared_distances(X)
+    T, status = exact_coupling(w, M)
+    assert status == "ok"
+    _, fun = highs_coupling(w, M / M.max())
+    assert np.sum(T * M / M.max()) == pytest.approx(fun, rel=1e-9, abs=1e-14)
+    np.testing.assert_allclose(T.sum(axis=0), 1 / 40, atol=1e-15)
+    np.testing.assert_allclose((40 * T.T @ X).mean(axis=0), w @ X, atol=1e-12)
+
+
 def test_cvxpy_lp_equals_the_network_simplex():
     X = cloud(12, 2, 3)
     step_exact = we.etpf_update(we.Ensemble(X), we.LinearMeasurement([[1.0, 0.0]], [[0.5]]), [0.7])

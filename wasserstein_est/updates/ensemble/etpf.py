@@ -76,14 +76,39 @@ def _scaled(M: np.ndarray) -> np.ndarray:
     return M / top if top > 0 else M
 
 
+#: Total importance mass below which the smallest weights are left out of the exact LP (module docstring).
+NEGLIGIBLE_MASS = 1e-15
+
+
+def support(w: np.ndarray, mass: float = NEGLIGIBLE_MASS) -> np.ndarray:
+    """Boolean mask of the members kept: all but the smallest weights whose total is <= ``mass``."""
+    order = np.argsort(w, kind="stable")
+    keep = np.ones(w.shape[0], dtype=bool)
+    keep[order[np.cumsum(w[order]) <= mass]] = False
+    return keep
+
+
 def exact_coupling(w: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, str]:
-    """The LP's optimal coupling by POT's network simplex; status "ok" or POT's warning."""
+    r"""The LP's optimal coupling by POT's network simplex; status "ok" or POT's warning.
+
+    The rows of members whose weights sum to at most :data:`NEGLIGIBLE_MASS` in all are
+    left out (their mass renormalized onto the others): the LP shrinks from
+    :math:`N \times N` to :math:`K \times N`, :math:`K` the members that carry weight,
+    and the analysis moves by at most that mass times the ensemble's diameter, round-off.
+    At L63 weights this is 10-30x faster at N = 500-1000 (``benchmarks/bench_etpf.py``).
+    """
     import ot
 
     N = w.shape[0]
-    # the marginals sum to one by construction (weights normalized in bayes_weights): POT's check is skipped
-    T, log = ot.emd(w, np.full(N, 1.0 / N), _scaled(M), log=True, center_dual=False, check_marginals=False)
+    keep = support(w)
+    a = w[keep] / w[keep].sum()
+    # the marginals sum to one by construction (normalized just above): POT's check is skipped
+    G, log = ot.emd(a, np.full(N, 1.0 / N), _scaled(M)[keep], log=True, center_dual=False, check_marginals=False)
     status = "ok" if log.get("result_code", 1) == 1 else f"emd: {log.get('warning')}"
+    if keep.all():
+        return G, status
+    T = np.zeros((N, N))
+    T[keep] = G
     return T, status
 
 
