@@ -33,11 +33,22 @@ GRIDS = {
         # PartFilt(N=100, reg=2.4, NER=0.3): 0.38), not re-tuned here (CPU budget; one entry = no tuning runs)
         "enkf": [{"inflation": 1.02, "rotate": True}],
         "pf": [{"threshold": 0.3, "regularization": 2.4}],
-        "etpf": [{"rejuvenation": 0.15}, {"rejuvenation": 0.3}, {"rejuvenation": 0.45}],
+        # ETPF and hybrid tuned at Ko = 500 on truths 100-102 (issue 17); the second-order correction
+        # (Acevedo, de Wiljes and Reich 2017) and the adaptive alpha (largest alpha with N_eff >= ess_target N)
+        # are grid entries
+        "etpf": [{"rejuvenation": h} for h in (0.1, 0.2, 0.3, 0.45, 0.6)]
+        + [{"rejuvenation": h, "second_order": True} for h in (0.05, 0.15)],
         # the hybrid's ETKF stage needs inflation (with 1.0 its spread collapsed to 0.13 and it lost track)
-        "hybrid_etpf": [{"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
-                        {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
-                        {"alpha": 0.5, "rejuvenation": 0.2, "inflation": 1.02, "rotate": True}],
+        "hybrid_etpf": [dict(o, inflation=1.02, rotate=True) for o in (
+            {"alpha": 0.05, "rejuvenation": 0.05}, {"alpha": 0.1, "rejuvenation": 0.1},
+            {"alpha": 0.2, "rejuvenation": 0.1}, {"alpha": 0.3, "rejuvenation": 0.1},
+            {"alpha": 0.3, "rejuvenation": 0.2}, {"alpha": 0.5, "rejuvenation": 0.2},
+            {"alpha": 0.3, "rejuvenation": 0.05, "second_order": True},
+            {"alpha": "adaptive", "ess_target": 0.5, "rejuvenation": 0.1},
+            {"alpha": "adaptive", "ess_target": 0.7, "rejuvenation": 0.1},
+            {"alpha": "adaptive", "ess_target": 0.9, "rejuvenation": 0.1},
+            {"alpha": "adaptive", "ess_target": 0.9, "rejuvenation": 0.2})]
+        + [{"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.05, "rotate": True}],
     },
     "sakov2008": {
         # DAPPER's LETKF suggestion for sakov2008 (N=7: infl 1.04, rot, loc_rad 4); not re-tuned (CPU budget)
@@ -47,6 +58,7 @@ GRIDS = {
     },
 }
 TUNE_TRIALS = (100, 101, 102)
+TUNE_KO = {"sakov2012": 500, "sakov2008": 200}
 HELDOUT_TRIALS = (0, 1, 2, 3)
 SEED = 2012
 
@@ -76,8 +88,9 @@ def run_job(job: dict) -> dict:
     from threadpoolctl import threadpool_limits
 
     from _lorenz_dapper import dapper_run
-    from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method
+    from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method, warm_imports
     from wasserstein_est.experiments.lorenz.settings import METHOD_UPDATES
+    warm_imports()  # POT's import (~10 s under load) must not land in the first run's wall time
     with threadpool_limits(1):
         setting, xx, yy = _truth(job["setting"], job["trial"], job["Ko"], Path(job["folder"]))
         ss = method_seed(SEED, job["trial"], job["family"] + job["method"], job["N"])
@@ -129,12 +142,15 @@ def main(argv=None) -> int:
     p.add_argument("--setting", default="sakov2012", choices=("sakov2012", "sakov2008"))
     p.add_argument("--sizes", default=None, help="comma-separated N (default 10,20,50,100 for L63, 20,40 for L96)")
     p.add_argument("--methods", default=None, help="comma-separated subset of our methods (default: the grid's)")
-    p.add_argument("--tune-ko", type=int, default=200, help="Ko of the tuning runs (default 200, the issue's T)")
+    p.add_argument("--tune-ko", type=int, default=None,
+                   help="Ko of the tuning runs (default 500 for sakov2012, 200 (the issue's T) for sakov2008)")
     p.add_argument("--heldout", default=None, help="comma-separated held-out trials (default 0,1,2,3)")
     p.add_argument("--ko", type=int, default=1000, help="Ko of the held-out runs (default 1000)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="results/lorenz_heldout")
     args = p.parse_args(argv)
+    if args.tune_ko is None:
+        args.tune_ko = TUNE_KO[args.setting]
     grid = GRIDS[args.setting]
     methods = list(grid) if args.methods is None else args.methods.split(",")
     sizes = [int(s) for s in (args.sizes or ("10,20,50,100" if args.setting == "sakov2012" else "20,40")).split(",")]

@@ -9,7 +9,7 @@ from scipy.stats import multivariate_normal
 
 import wasserstein_est as we
 from wasserstein_est.updates.ensemble.etpf import exact_coupling, sinkhorn_coupling, squared_distances
-from wasserstein_est.updates.ensemble.hybrid import _log_c
+from wasserstein_est.updates.ensemble.hybrid import ALPHA_TOL, _log_c, adaptive_alpha
 from wasserstein_est.updates.ensemble.pf import systematic_resample
 
 
@@ -362,6 +362,70 @@ def test_hybrid_evidence_is_the_particle_evidence_and_near_the_exact_one(alpha):
 def test_bad_alpha():
     with pytest.raises(ValueError, match=r"alpha must be in \[0, 1\]"):
         we.hybrid_etpf_update(we.Ensemble(cloud(10, 3)), SENSOR, [0.0, 0.0], alpha=1.2)
+    with pytest.raises(ValueError, match=r"alpha must be a number in \[0, 1\] or 'adaptive'; got 'auto'"):
+        we.hybrid_etpf_update(we.Ensemble(cloud(10, 3)), SENSOR, [0.0, 0.0], alpha="auto")
+    for tau in (0.0, 1.5):
+        with pytest.raises(ValueError, match="ess_target must be"):
+            we.hybrid_etpf_update(we.Ensemble(cloud(10, 3)), SENSOR, [0.0, 0.0], alpha="adaptive", ess_target=tau)
+
+
+def brute_force_ess(loglik, alphas):
+    """N_eff / N of w ~ exp(alpha * loglik) on a grid of alphas, in plain linear arithmetic (max subtracted)."""
+    E = np.exp(alphas[:, None] * (loglik - loglik.max())[None, :])
+    return E.sum(axis=1) ** 2 / (E**2).sum(axis=1) / loglik.shape[0]
+
+
+def sensor_loglik(X, y):
+    return multivariate_normal(np.zeros(2), SENSOR.R).logpdf(np.asarray(y) - X @ SENSOR.C.T)
+
+
+@pytest.mark.parametrize("scale, tau", [(1.0, 0.5), (3.0, 0.5), (3.0, 0.2), (6.0, 0.8)])
+def test_adaptive_alpha_is_the_largest_meeting_the_target(scale, tau):
+    # against a brute-force grid of 20001 alphas (scipy's log-densities, linear-domain ESS): the chosen alpha
+    # is the grid's largest admissible one to the grid step plus the bisection tolerance, and meets the target
+    X = cloud(60, 3, 40, scale)
+    ll = sensor_loglik(X, [1.0, -0.5])
+    grid = np.linspace(0.0, 1.0, 20001)
+    ess = brute_force_ess(ll, grid)
+    assert ess[-1] < tau  # the case needs tempering
+    best = grid[ess >= tau].max()
+    a = adaptive_alpha(np.full(60, -np.log(60)), ll, tau)
+    assert abs(a - best) <= 1 / 20000 + ALPHA_TOL
+    e_a, e_next = brute_force_ess(ll, np.array([a, a + ALPHA_TOL]))
+    assert e_a >= tau * (1 - 1e-12) and e_next < tau
+
+
+def test_adaptive_alpha_is_one_for_near_uniform_weights_and_the_step_records_it():
+    X = cloud(30, 3, 41)
+    flat = we.LinearMeasurement(SENSOR.C, 1e4 * SENSOR.R)  # N_eff / N ~ 1 - 1e-4
+    ens, y = we.Ensemble(X), [0.2, 0.1]
+    step = we.hybrid_etpf_update(ens, flat, y, alpha="adaptive", ess_target=0.9)
+    assert step.alpha == 1.0
+    np.testing.assert_allclose(step.posterior.members, we.etpf_update(ens, flat, y).posterior.members, atol=1e-12)
+
+
+def test_adaptive_hybrid_is_the_fixed_hybrid_at_the_chosen_alpha():
+    X = cloud(40, 3, 42, 3.0)
+    ens, y = we.Ensemble(X), [1.0, -0.5]
+    step = we.hybrid_etpf_update(ens, SENSOR, y, alpha="adaptive", ess_target=0.5, inflation=1.05, rotate=True,
+                                 rejuvenation=0.1, rng=7)
+    assert 0.0 < step.alpha < 1.0
+    assert step.alpha == adaptive_alpha(np.log(ens.weights), sensor_loglik(X, y), 0.5)
+    fixed = we.hybrid_etpf_update(ens, SENSOR, y, alpha=step.alpha, inflation=1.05, rotate=True, rejuvenation=0.1,
+                                  rng=7)
+    np.testing.assert_array_equal(step.posterior.members, fixed.posterior.members)
+    assert step.log_likelihood == fixed.log_likelihood and fixed.alpha == step.alpha
+    # the tempered ETPF stage's effective size is the target (to the bisection's tolerance)
+    assert step.effective_size == pytest.approx(0.5 * 40, rel=1e-4)
+
+
+def test_adaptive_hybrid_limit_at_a_full_target_is_the_etkf():
+    # ess_target = 1 is met by uniform weights only: the bisection keeps alpha = 0, the ETKF exactly
+    X = cloud(20, 3, 43)
+    ens, y = we.Ensemble(X), [0.3, 0.1]
+    step = we.hybrid_etpf_update(ens, SENSOR, y, alpha="adaptive", ess_target=1.0)
+    assert step.alpha == 0.0
+    np.testing.assert_array_equal(step.posterior.members, we.enkf_update(ens, SENSOR, y).posterior.members)
 
 
 # --- prediction and the loop -------------------------------------------------------------------------
@@ -393,6 +457,7 @@ def test_lorenz96_tendency_is_the_textbook_formula():
     ("pf", 100, {"regularization": 2.4, "threshold": 0.3}),  # DAPPER's suggested PartFilt(N=100, reg=2.4, NER=0.3)
     ("etpf", 30, {"rejuvenation": 0.3}),
     ("hybrid_etpf", 30, {"alpha": 0.3, "inflation": 1.02, "rejuvenation": 0.2}),
+    ("hybrid_etpf", 30, {"alpha": "adaptive", "ess_target": 0.5, "inflation": 1.02, "rejuvenation": 0.1}),
 ])
 def test_run_filter_tracks_lorenz63_and_is_reproducible(update, N, options):
     dyn = we.lorenz63_dynamics(dt=0.01, steps=25)

@@ -129,7 +129,8 @@ def run_method(setting, update: str, options: dict, N: int, xx: np.ndarray, yy: 
         run = run_filter(Ensemble(E0), setting.dynamics(), setting.measurement(), yy, update=update, rng=rng, **kw)
     except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
         return {"rmse_a": None, "rmv_a": None, "energy_a": None, "rmse_f": None, "lost_track": True,
-                "seconds": time.perf_counter() - t0, "failure": f"{type(exc).__name__}: {exc}", "degenerate": None}
+                "seconds": time.perf_counter() - t0, "failure": f"{type(exc).__name__}: {exc}", "degenerate": None,
+                "alpha_mean": None}
     seconds = time.perf_counter() - t0
     if update == "pf":  # DAPPER's PartFilt assesses the analysis before resampling: the weighted forecast
         members = np.stack([p.members for p in run.priors])
@@ -142,6 +143,8 @@ def run_method(setting, update: str, options: dict, N: int, xx: np.ndarray, yy: 
     out["seconds"] = seconds
     out["failure"] = None
     out["degenerate"] = int(sum(s == "degenerate" for s in run.statuses))
+    alphas = [r.alpha for r in run.results if getattr(r, "alpha", None) is not None]
+    out["alpha_mean"] = float(np.mean(alphas)) if alphas else None  # the hybrid's bridging parameter, per step
     return out
 
 

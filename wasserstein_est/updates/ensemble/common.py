@@ -39,6 +39,7 @@ class EnsembleStep:
     status: str  #: "ok", "degenerate" (N_eff ~ 1), or a solver's status
     coupling: np.ndarray | None = None  #: the (N, N) transport plan of an OT update, rows = forecast members
     weights: np.ndarray | None = None  #: the importance weights (N,) the update transported or resampled
+    alpha: float | None = None  #: the hybrid's bridging parameter used at this step (chosen per step when adaptive)
 
 
 def check_pair(prior, meas, y):
