@@ -236,3 +236,28 @@ def test_resume_changes_no_finished_trial(tmp_path, monkeypatch):
     assert calls == [1]
     assert (out / "trials.jsonl").read_bytes().startswith(first)
     assert len((out / "trials.jsonl").read_text().splitlines()) == 2
+
+
+def test_adaptive_hybrid_options_reach_the_update_and_the_fingerprint():
+    """alpha='adaptive' passes through the experiment's options: the run's alpha_mean is the mean of the
+    per-step alphas of the same filter run by hand (run_filter, same stream), and the option is fingerprinted."""
+    import wasserstein_est as we
+    from wasserstein_est.experiments.campaign import fingerprint
+    from wasserstein_est.experiments.lorenz.experiment import run_method
+
+    setting = L63.with_length(Ko=12, burn_in=0.5)
+    xx, yy = simulate_truth(setting, np.random.default_rng(3))
+    opts = {"alpha": "adaptive", "ess_target": 0.6, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True}
+    out = run_method(setting, "hybrid_etpf", opts, 8, xx, yy, np.random.default_rng(4))
+    rng = np.random.default_rng(4)
+    E0 = np.asarray(setting.x0) + np.sqrt(setting.x0_var) * rng.standard_normal((8, 3))
+    run = we.run_filter(we.Ensemble(E0), setting.dynamics(), setting.measurement(), yy, update="hybrid_etpf",
+                        rng=rng, **opts)
+    alphas = [r.alpha for r in run.results]
+    assert all(0.0 <= a <= 1.0 for a in alphas) and len(set(alphas)) > 1  # chosen per step
+    assert out["alpha_mean"] == pytest.approx(np.mean(alphas), rel=1e-12)
+    base = dict(methods=("hybrid_etpf",), ensemble_sizes=(8,), Ko=12, burn_in=0.5)
+    fixed = LorenzConfig(options={"hybrid_etpf": {"8": dict(opts, alpha=0.3)}}, **base)
+    adaptive = LorenzConfig(options={"hybrid_etpf": {"8": opts}}, **base)
+    assert adaptive.options["hybrid_etpf"]["8"]["alpha"] == "adaptive"
+    assert fingerprint(adaptive) != fingerprint(fixed)

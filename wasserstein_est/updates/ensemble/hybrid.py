@@ -22,7 +22,7 @@ whose tempered weights :math:`w_j(\alpha) \propto w_j^- \pi(y \mid x_j)^{\alpha}
     \frac{N_{\mathrm{eff}}(\alpha)}{N} = \frac{(\sum_j w_j(\alpha))^2}{N \sum_j w_j(\alpha)^2}
     \ge \tau \quad (\tau = \texttt{ess\_target}),
 
-found by bisection to :data:`ALPHA_TOL` on :math:`\log N_{\mathrm{eff}}(\alpha) =
+found by bisection to :data:`~wasserstein_est.updates.ensemble.hybrid.ALPHA_TOL` on :math:`\log N_{\mathrm{eff}}(\alpha) =
 2 \operatorname{logsumexp}(\log w^- + \alpha \ell) - \operatorname{logsumexp}(2 \log w^- +
 2 \alpha \ell)` (:math:`\ell_j` the members' log-likelihoods).  For uniform :math:`w^-`
 (the hybrid's own output) :math:`N_{\mathrm{eff}}(\alpha)` is non-increasing in
