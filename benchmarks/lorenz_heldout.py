@@ -210,6 +210,17 @@ def main(argv=None) -> int:
             cells.append(cell + (f" [{lost}]" if lost else "") + f" ({sec:.0f} s)")
         name = ("DAPPER " + {"enkf": "EnKF-Sqrt/LETKF", "pf": "PartFilt"}[m]) if fam == "dapper" else m
         print(f"| {name} | " + " | ".join(cells) + " |")
+    print("\nper truth (trials " + ", ".join(map(str, heldout)) + "): rmse.a; mean alpha of the adaptive hybrid")
+    for (fam, m), byN in rows.items():
+        if fam != "ours" or m not in ("etpf", "hybrid_etpf"):
+            continue
+        for N in sizes:
+            rs = sorted(byN.get(N, []), key=lambda r: r["trial"])
+            vals = " / ".join("failed" if r["rmse_a"] is None else f"{r['rmse_a']:.3f}" for r in rs)
+            al = [r.get("alpha_mean") for r in rs]
+            extra = (" (alpha " + " / ".join(f"{a:.2f}" for a in al) + ")") if chosen[m, N].get("alpha") == "adaptive" \
+                and all(a is not None for a in al) else ""
+            print(f"  {m} N={N} {chosen[m, N]}: {vals}{extra}")
     (folder / "chosen.json").write_text(json.dumps({f"{m},{N}": o for (m, N), o in chosen.items()}, indent=1))
     return 0
 

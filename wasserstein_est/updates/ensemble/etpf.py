@@ -22,7 +22,11 @@ Because the rows of :math:`T` sum to :math:`w`, the analysis mean
 (to round-off), whatever the coupling's quality; the transform is deterministic and
 shrinks the spread (each :math:`x^a_j` is a convex combination), so a filter needs
 rejuvenation: :math:`x^a_j \mathrel{+}= h\, \xi_j` with :math:`\xi_j` drawn with the
-forecast covariance and centred over members (the mean is kept).
+forecast covariance and centred over members (the mean is kept).  With
+``rejuvenation_cov="analysis"`` the noise has the importance-weighted (analysis)
+covariance :math:`P_w = \sum_i w_i (x_i - \bar x_w)(x_i - \bar x_w)^T` instead, as the
+regularized particle filter jitters (Musso, Oudjane and Le Gland 2001; DAPPER's
+``PartFilt(reg)``): :math:`\xi = \Xi\, \mathrm{diag}(\sqrt w) (X - \mathbf 1 \bar x_w^T)`.
 
 ``method="exact"`` solves the LP by POT's network simplex (``ot.emd``);
 ``"sinkhorn"`` adds the entropy :math:`\varepsilon \sum T_{ij} \log T_{ij}` (cost scaled
@@ -182,6 +186,25 @@ def rejuvenate(Xa: np.ndarray, A_f: np.ndarray, h: float, gen: np.random.Generat
     return Xa + h * xi
 
 
+REJUVENATION_COVS = ("forecast", "analysis")
+
+
+def rejuvenation_anomalies(X: np.ndarray, w: np.ndarray, cov: str) -> np.ndarray:
+    r"""Anomalies whose Gram matrix over :math:`N - 1` is the noise covariance: the forecast's
+    :math:`X - \bar x`, or :math:`\sqrt{N-1}\, \mathrm{diag}(\sqrt w)(X - \bar x_w)` (covariance :math:`P_w`)."""
+    if cov == "forecast":
+        return X - X.mean(axis=0)
+    mu = w @ X
+    return np.sqrt((X.shape[0] - 1) * w)[:, None] * (X - mu)
+
+
+def check_rejuvenation_cov(cov) -> str:
+    """``rejuvenation_cov`` as one of :data:`REJUVENATION_COVS`, else a ValueError."""
+    if cov not in REJUVENATION_COVS:
+        raise ValueError(f"rejuvenation_cov must be one of {', '.join(REJUVENATION_COVS)}; got {cov!r}")
+    return cov
+
+
 def check_etpf_options(method, epsilon, rejuvenation, second_order, localization, n, m, R):
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -201,7 +224,8 @@ def check_etpf_options(method, epsilon, rejuvenation, second_order, localization
 
 
 def transport_analysis(prior: Ensemble, meas, yv: np.ndarray, L: np.ndarray, *, method: str, epsilon: float,
-                       rejuvenation: float, second_order: bool, localization, gen) -> EnsembleStep:
+                       rejuvenation: float, second_order: bool, localization, gen,
+                       rejuvenation_cov: str = "forecast") -> EnsembleStep:
     """The ETPF analysis for a validated y and the noise factor L (``etpf_update`` and the hybrid share it)."""
     X = prior.members
     N, n = X.shape
@@ -226,7 +250,7 @@ def transport_analysis(prior: Ensemble, meas, yv: np.ndarray, L: np.ndarray, *, 
     if st != "ok":
         status = st
     if rejuvenation > 0:
-        Xa = rejuvenate(Xa, X - X.mean(axis=0), rejuvenation, gen)
+        Xa = rejuvenate(Xa, rejuvenation_anomalies(X, w, rejuvenation_cov), rejuvenation, gen)
     return EnsembleStep(Ensemble._wrap(Xa), log_evidence, n_eff, status, coupling=T, weights=w)
 
 
@@ -254,7 +278,7 @@ def _localized(prior: Ensemble, X: np.ndarray, Dw: np.ndarray, loc: Localization
 
 def etpf_update(prior: Ensemble, meas, y, *, method: str = "exact", epsilon: float = 0.01,
                 rejuvenation: float = 0.0, second_order: bool = False, localization: Localization | None = None,
-                rng=None) -> EnsembleStep:
+                rng=None, rejuvenation_cov: str = "forecast") -> EnsembleStep:
     r"""The ETPF analysis :math:`X^a = N T^T X` (module docstring).
 
     Parameters
@@ -279,6 +303,9 @@ def etpf_update(prior: Ensemble, meas, y, *, method: str = "exact", epsilon: flo
         The localized ETPF (needs a diagonal R).
     rng : int, Generator or None
         For the rejuvenation noise.
+    rejuvenation_cov : {"forecast", "analysis"}, default "forecast"
+        The rejuvenation noise's covariance: the forecast ensemble's, or the
+        importance-weighted one (the regularized particle filter's choice).
 
     Returns
     -------
@@ -312,4 +339,5 @@ def etpf_update(prior: Ensemble, meas, y, *, method: str = "exact", epsilon: flo
     eps, h = check_etpf_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
     return transport_analysis(prior, meas, yv, noise_factor(R), method=method, epsilon=eps, rejuvenation=h,
                               second_order=second_order, localization=localization,
-                              gen=generator(rng) if h > 0 else None)
+                              gen=generator(rng) if h > 0 else None,
+                              rejuvenation_cov=check_rejuvenation_cov(rejuvenation_cov))

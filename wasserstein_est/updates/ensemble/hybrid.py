@@ -44,7 +44,7 @@ from ...types.ensemble import Ensemble
 from .common import (EnsembleStep, check_pair, check_positive, generator, inflate, innovations, log_likelihoods,
                      mean_preserving_rotation, noise_factor, observe, whiten)
 from .enkf import enkf_update, kalman_analysis
-from .etpf import check_etpf_options, transport_analysis
+from .etpf import check_etpf_options, check_rejuvenation_cov, transport_analysis
 from .localization import Localization
 
 
@@ -134,7 +134,8 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float | str = 0.5, es
                        inflation: float = 1.0,
                        rotate: bool = False, method: str = "exact", epsilon: float = 0.01,
                        rejuvenation: float = 0.0, second_order: bool = False,
-                       localization: Localization | None = None, rng=None) -> EnsembleStep:
+                       localization: Localization | None = None, rng=None,
+                       rejuvenation_cov: str = "forecast") -> EnsembleStep:
     r"""ETPF with :math:`R/\alpha`, then ETKF with :math:`R/(1-\alpha)` (module docstring).
 
     Parameters
@@ -151,7 +152,7 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float | str = 0.5, es
         :math:`\tau` of the adaptive alpha (unused for a numeric alpha).
     inflation, rotate
         Of the ETKF stage (:func:`~wasserstein_est.enkf_update`).
-    method, epsilon, rejuvenation, second_order
+    method, epsilon, rejuvenation, second_order, rejuvenation_cov
         Of the ETPF stage (:func:`~wasserstein_est.etpf_update`).
     localization : Localization, optional
         Localizes both stages (localized ETPF and LETKF).
@@ -175,6 +176,7 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float | str = 0.5, es
     a, tau = check_alpha(alpha, ess_target)
     R = meas.R
     eps, h = check_etpf_options(method, epsilon, rejuvenation, second_order, localization, prior.dim, R.shape[0], R)
+    cov = check_rejuvenation_cov(rejuvenation_cov)
     gen = generator(rng)
     gamma = check_positive(inflation, "inflation")
     if not isinstance(rotate, bool):
@@ -183,13 +185,15 @@ def hybrid_etpf_update(prior: Ensemble, meas, y, *, alpha: float | str = 0.5, es
         a = adaptive_alpha(*member_log_likelihoods(prior, meas, yv, R), tau)
         if a == 1.0:
             first = transport_analysis(prior, meas, yv, noise_factor(R), method=method, epsilon=eps,
-                                       rejuvenation=h, second_order=second_order, localization=localization, gen=gen)
+                                       rejuvenation=h, second_order=second_order, localization=localization, gen=gen,
+                               rejuvenation_cov=cov)
             return replace(spread_stage(first, gamma, rotate, gen), alpha=1.0)
     if a == 0.0:
         return replace(enkf_update(prior, meas, yv, inflation=inflation, rotate=rotate, localization=localization,
                                    rng=gen), alpha=0.0)
     first = transport_analysis(prior, meas, yv, noise_factor(R, 1.0 / a), method=method, epsilon=eps,
-                               rejuvenation=h, second_order=second_order, localization=localization, gen=gen)
+                               rejuvenation=h, second_order=second_order, localization=localization, gen=gen,
+                               rejuvenation_cov=cov)
     if a == 1.0:
         if inflation != 1.0 or rotate:
             raise ValueError("alpha = 1 is the ETPF alone: inflation and rotate are options of the ETKF stage "
