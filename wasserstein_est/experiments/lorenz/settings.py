@@ -142,17 +142,20 @@ SETTINGS = {
 #: Default options per setting, method and N (module docstring; ``benchmarks/lorenz_heldout.py`` tunes them).
 TUNED = {
     # sakov2012: enkf and pf at DAPPER's suggested tuning of this HMM (EnKF('Sqrt', N=10, infl=1.02,
-    # rot=True); PartFilt(N=100, reg=2.4, NER=0.3)) at every N; etpf and hybrid_etpf chosen from the grid of
-    # benchmarks/lorenz_heldout.py on tuning truths 100-102 (Ko = 200).
+    # rot=True); PartFilt(N=100, reg=2.4, NER=0.3)) at every N; etpf and hybrid_etpf chosen from the grids of
+    # benchmarks/lorenz_heldout.py on tuning truths 100-102 at Ko = 500 (7 ETPF entries, 12 hybrid entries with
+    # the second-order correction and the adaptive alpha among them; the adaptive alpha was chosen at no N)
     "sakov2012": {
         "enkf": {N: {"inflation": 1.02, "rotate": True} for N in (10, 20, 50, 100)},
         "pf": {N: {"threshold": 0.3, "regularization": 2.4} for N in (10, 20, 50, 100)},
-        "etpf": {10: {"rejuvenation": 0.45}, 20: {"rejuvenation": 0.45}, 50: {"rejuvenation": 0.3},
-                 100: {"rejuvenation": 0.3}},
-        "hybrid_etpf": {10: {"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
-                        20: {"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
-                        50: {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
-                        100: {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True}},
+        "etpf": {10: {"rejuvenation": 0.6}, 20: {"rejuvenation": 0.6}, 50: {"rejuvenation": 0.3},
+                 100: {"rejuvenation": 0.15, "second_order": True}},
+        "hybrid_etpf": {10: {"alpha": 0.05, "rejuvenation": 0.05, "inflation": 1.02, "rotate": True},
+                        20: {"alpha": 0.05, "rejuvenation": 0.05, "inflation": 1.02, "rotate": True},
+                        50: {"alpha": 0.3, "rejuvenation": 0.05, "second_order": True, "inflation": 1.02,
+                             "rotate": True},
+                        100: {"alpha": 0.3, "rejuvenation": 0.05, "second_order": True, "inflation": 1.02,
+                              "rotate": True}},
     },
     # sakov2008: the LETKF at DAPPER's suggestion (LETKF(N=7, infl=1.04, rot=True, loc_rad=4)); the localized
     # ETPF and hybrid by hand, not tuned (CPU budget); the PF is not expected to track at these N.
