@@ -186,6 +186,7 @@ def rejuvenate(Xa: np.ndarray, A_f: np.ndarray, h: float, gen: np.random.Generat
     return Xa + h * xi
 
 
+#: Covariances of the rejuvenation noise (``rejuvenation_cov``): the forecast ensemble's or the weighted one.
 REJUVENATION_COVS = ("forecast", "analysis")
 
 
@@ -199,7 +200,8 @@ def rejuvenation_anomalies(X: np.ndarray, w: np.ndarray, cov: str) -> np.ndarray
 
 
 def check_rejuvenation_cov(cov) -> str:
-    """``rejuvenation_cov`` as one of :data:`REJUVENATION_COVS`, else a ValueError."""
+    """``rejuvenation_cov`` as one of
+    :data:`~wasserstein_est.updates.ensemble.etpf.REJUVENATION_COVS`, else a ValueError."""
     if cov not in REJUVENATION_COVS:
         raise ValueError(f"rejuvenation_cov must be one of {', '.join(REJUVENATION_COVS)}; got {cov!r}")
     return cov

@@ -22,7 +22,8 @@ whose tempered weights :math:`w_j(\alpha) \propto w_j^- \pi(y \mid x_j)^{\alpha}
     \frac{N_{\mathrm{eff}}(\alpha)}{N} = \frac{(\sum_j w_j(\alpha))^2}{N \sum_j w_j(\alpha)^2}
     \ge \tau \quad (\tau = \texttt{ess\_target}),
 
-found by bisection to :data:`~wasserstein_est.updates.ensemble.hybrid.ALPHA_TOL` on :math:`\log N_{\mathrm{eff}}(\alpha) =
+found by bisection to :data:`~wasserstein_est.updates.ensemble.hybrid.ALPHA_TOL` on
+:math:`\log N_{\mathrm{eff}}(\alpha) =
 2 \operatorname{logsumexp}(\log w^- + \alpha \ell) - \operatorname{logsumexp}(2 \log w^- +
 2 \alpha \ell)` (:math:`\ell_j` the members' log-likelihoods).  For uniform :math:`w^-`
 (the hybrid's own output) :math:`N_{\mathrm{eff}}(\alpha)` is non-increasing in
@@ -57,7 +58,8 @@ ALPHA_TOL = 1e-6
 
 
 def log_effective_size(log_w0: np.ndarray, loglik: np.ndarray, alpha: float) -> float:
-    r""":math:`\log N_{\mathrm{eff}}` of the tempered weights :math:`w_j \propto e^{\log w^-_j + \alpha \ell_j}` (log domain)."""
+    r""":math:`\log N_{\mathrm{eff}}` of the tempered weights
+    :math:`w_j \propto e^{\log w^-_j + \alpha \ell_j}` (log domain)."""
     lw = log_w0 + alpha * loglik
     return float(2.0 * logsumexp(lw) - logsumexp(2.0 * lw))
 
