@@ -242,3 +242,13 @@ def test_em_backend_reaches_the_config(tmp_path, capsys):
     with pytest.raises(SystemExit):
         duffing(tmp_path / "t", "--em-backend", "torch")
     assert "invalid choice: 'torch'" in capsys.readouterr().err
+
+
+def test_a_finished_rerun_prints_one_line_and_no_progress(tmp_path, capsys):
+    # without --quiet: the "holds this campaign" line only, no "trials done 1/1" progress after it
+    finished_campaign(tmp_path)
+    argv = [a for a in TINY if a != "--quiet"]
+    assert main(["duffing", "--out", str(tmp_path), *argv]) == 0
+    err = capsys.readouterr().err
+    assert err == (f"{PROG}{tmp_path} holds this campaign (the same options): 1 of 1 trial(s) done; nothing to run, "
+                   "its summary follows\n")

@@ -218,3 +218,11 @@ def test_a_full_disk_at_write_time_is_one_line_and_exit_2(capsys):
     out, err = capsys.readouterr()
     assert rc == 2 and "cvxpy/CLARABEL" in out  # the table was printed, the file could not be written
     assert err == "wasserstein-est compare: --json /dev/full: cannot write (No space left on device)\n"
+
+
+def test_compare_piped_writes_no_progress_bar(capsys):
+    # stderr is not a terminal here (pytest captures it): no tqdm bar, no carriage return near the table
+    assert main(["compare", "kalman_cross_moment", "--solvers", "clarabel", "--no-robust"]) == 0
+    out, err = capsys.readouterr()
+    assert "\r" not in err and "\r" not in out and "problems" not in err
+    assert out.splitlines()[0].split() == [c.removesuffix("_s") for c in COLUMNS if c != "error"]

@@ -85,7 +85,9 @@ def _cmd_compare(args) -> int:
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(problems) + len(robust), desc="problems", file=sys.stderr, leave=False)
+        # a bar on a terminal only: piped or logged, its carriage returns would share lines with the table
+        bar = tqdm(total=len(problems) + len(robust), desc="problems", file=sys.stderr, leave=False,
+                   disable=not sys.stderr.isatty())
         progress = lambda _p: bar.update(1)  # noqa: E731
     try:
         rows = compare(problems, cvxpy_solvers=solvers, ngsf_methods=methods, progress=progress) if problems else []
@@ -280,7 +282,7 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
                 rest = total - done
                 notify(f"{args.out} holds this campaign (the same options): {done} of {total} trial(s) done; "
                        + (f"running the {rest} missing" if rest else "nothing to run, its summary follows"))
-        if not args.quiet:
+        if not args.quiet and not (started[0] == total and not args.force):  # a finished campaign: said above
             shown.trial_done(done, total)
 
     work = None if args.quiet or units_per_trial == 1 else shown.work
