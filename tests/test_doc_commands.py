@@ -1,4 +1,4 @@
-"""Every command the README, the docs pages and the gallery's docstrings show, run as a user would copy it.
+"""Every command the README, the docs pages (.rst and .md) and the gallery's docstrings show, run as a user would copy it.
 
 The commands are extracted from the files at test time (code blocks, ``inline`` and `inline` spans, lines
 after ``&&``), so a command added to the docs is tested without touching this file.  Each is run in
@@ -31,7 +31,7 @@ SPAN = re.compile(r"``([^`]+)``|`([^`]+)`")
 def doc_sources() -> dict[str, str]:
     """File (relative to the repository) -> the text its commands are taken from."""
     texts = {}
-    for path in [REPO / "README.md", *sorted((REPO / "docs").glob("*.rst"))]:
+    for path in [REPO / "README.md", *sorted((REPO / "docs").glob("*.rst")), *sorted((REPO / "docs").glob("*.md"))]:
         if path.is_file():
             texts[str(path.relative_to(REPO))] = path.read_text()
     for path in sorted((REPO / "examples").glob("*.py")):
@@ -129,6 +129,9 @@ def _tiny(sub: str, args: list[str], out: Path, suite: Path, robust_suite: Path)
         return extra
     if sub == "robust":
         return ["--trials", "1", "--T", "10", "--workers", "1", "--quiet", "--out", str(out)]
+    if sub == "lorenz":
+        return ["--trials", "1", "--ko", "10", "--burn-in", "0", "--ensemble-size", "10", "--workers", "1",
+                "--quiet", "--out", str(out)]
     if sub == "compare":
         extra = ["--quiet"]
         if "--problems" not in args:

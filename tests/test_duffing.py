@@ -330,3 +330,16 @@ def test_unexpected_filter_errors_are_recorded_and_solver_errors_pickle(monkeypa
     rec = run_trial(DuffingConfig(**SMALL, filters=("ukf", "pf")), 0)
     assert rec["filters"]["ukf"]["failure"] == "SolverFailedError: transport LP: status 'optimal_inaccurate'"
     assert len(rec["filters"]["pf"]["means"]) == 3
+
+
+def test_the_console_table_writes_huge_anees_in_exponent_form():
+    # nGSF's ANEES reaches 1e15: "1304343945402024.50" is unreadable; small values keep two decimals
+    from wasserstein_est.experiments.duffing.report import format_summary
+
+    row = {k: 0.1 for k in ("rmse_x1", "rmse_x2", "rmse", "anees_percent_steps_in_band", "mean_trace_P",
+                            "mean_w2sq_to_truth", "mean_energy_score", "mean_log_score", "ms_per_step")}
+    summary = {"trials": 1, "seed": 0, "steps": 2, "anees_band_95": [1.0, 2.0],
+               "filters": {"ngsf": {**row, "anees": 1304343945402024.5, "failed_trials": 0},
+                           "gsf": {**row, "anees": 2.3456, "failed_trials": 0}}}
+    text = format_summary(summary)
+    assert "1.3e+15" in text and "1304343945402024" not in text and " 2.35 " in text

@@ -129,7 +129,7 @@ def test_cli_log_file_progress_table_and_version(tmp_path, capsys):
     assert "\r" not in cap.err and "trials done 2/2" in cap.err
     assert cap.out.splitlines()[0].startswith("filter ")
     assert "Paired differences to the GSF over 2 trial(s)" in cap.out
-    assert "the documented campaign (docs/duffing.md) is 100: wasserstein-est duffing --trials 100" in cap.out
+    assert "documented campaign" not in cap.out  # another setting than the paper's: no pointer to its campaign
     import wasserstein_est
 
     saved = json.loads((out / "config.json").read_text())
@@ -137,3 +137,13 @@ def test_cli_log_file_progress_table_and_version(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     d = summary["paired_vs_gsf"]["filters"]["ukf"]["rmse"]
     assert d["ci_low"] <= d["mean"] <= d["ci_high"]
+
+
+def test_the_pointer_to_the_documented_campaign_is_for_the_papers_setting_only():
+    from wasserstein_est.cli import _documented_campaign_hint
+
+    hint = _documented_campaign_hint(DuffingConfig(seed=3), 8)
+    assert hint.endswith("is 100: wasserstein-est duffing --trials 100 --out results/duffing_100)")
+    assert _documented_campaign_hint(DuffingConfig(), 100) is None
+    assert _documented_campaign_hint(DuffingConfig(noise="mixture"), 50) is None
+    assert _documented_campaign_hint(DuffingConfig(measure="range"), 8) is None

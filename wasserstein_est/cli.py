@@ -317,6 +317,16 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
     return records, None
 
 
+def _documented_campaign_hint(config, trials: int) -> str | None:
+    """The pointer to the 100-trial campaign, for a shorter run of the paper's setting (any seed); else None."""
+    from .experiments.duffing.experiment import DuffingConfig
+
+    if trials >= README_TRIALS or config != DuffingConfig(seed=config.seed):
+        return None
+    return (f"(this is {trials} trial(s); the documented campaign (docs/duffing.md) is {README_TRIALS}: "
+            f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
+
+
 def _cmd_duffing(args) -> int:
     from .experiments.duffing.campaign import run_campaign
     from .experiments.duffing.experiment import DuffingConfig
@@ -346,9 +356,8 @@ def _cmd_duffing(args) -> int:
         return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
                     f"(the trials are kept in {args.out}/trials.jsonl)")
     print(format_summary(summary))
-    if args.trials < README_TRIALS:
-        print(f"(this is {args.trials} trial(s); the documented campaign (docs/duffing.md) is {README_TRIALS}: "
-              f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
+    if hint := _documented_campaign_hint(config, args.trials):
+        print(hint)
     print(f"results in {args.out}: config.json, trials.jsonl, metrics.csv, summary.json, README.md, "
           f"{', '.join(FIGURES)}")
     return 0

@@ -166,7 +166,8 @@ def format_summary(summary: dict) -> str:
         def v(key, fmt="{:.4f}"):
             return "-" if f[key] is None else fmt.format(f[key])
 
-        row = [display_name(name), v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", "{:.2f}"),
+        anees = "{:.2f}" if f["anees"] is None or abs(f["anees"]) < 1e4 else "{:.3g}"  # nGSF's reach 1e15
+        row = [display_name(name), v("rmse_x1"), v("rmse_x2"), v("rmse"), v("anees", anees),
                v("anees_percent_steps_in_band", "{:.0f}%"), v("mean_trace_P"), v("mean_w2sq_to_truth"),
                v("mean_energy_score"), v("mean_log_score", "{:.3g}"), v("ms_per_step", "{:.1f}"),
                str(f["failed_trials"])]
