@@ -210,6 +210,17 @@ def test_cli_tiny_run_writes_summary(tmp_path, capsys):
     assert "| enkf |" in capsys.readouterr().out
 
 
+def test_cli_progress_is_per_run_inside_a_trial(tmp_path, capsys):
+    # a log (not a terminal): one line per finished run of a method at one N, 2 methods x 2 sizes
+    out = tmp_path / "run"
+    assert main(["lorenz", "--ko", "8", "--burn-in", "0.5", "--ensemble-size", "4,6", "--methods", "enkf,etpf",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    runs = [ln for ln in err if "runs done " in ln]
+    assert [ln.split("runs done ")[1].split(",")[0] for ln in runs][:5] == ["0/4", "1/4", "2/4", "3/4", "4/4"]
+    assert err[-1] == "wasserstein-est lorenz: runs done 4/4, trials done 1/1"
+
+
 def test_cli_truth_file_and_errors(tmp_path, truth_file, capsys):
     path, xx, yy = truth_file
     out, rc = _cli(tmp_path, "--truth", str(path), "--ko", "5")

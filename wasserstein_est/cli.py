@@ -455,7 +455,8 @@ def _cmd_lorenz(args) -> int:
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers)
+    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers,
+                                        units_per_trial=len(config.methods) * len(config.ensemble_sizes), unit="run")
     if records is None:
         return rc
     elapsed = time.perf_counter() - t0

@@ -44,14 +44,15 @@ def _trial(config: LorenzConfig, trial: int) -> dict:
 
 def run_campaign(config: LorenzConfig, out, *, trials: int = 1, workers: int = 1, scheduler: str | None = None,
                  resume: bool = False, force: bool = False, continue_same: bool = False, progress=None,
-                 notify=None) -> list[dict]:
+                 notify=None, work=None) -> list[dict]:
     """Run Lorenz trials ``0 .. trials-1``; their records sorted by trial.
 
     Parameters and errors as :func:`wasserstein_est.experiments.campaign.run_campaign`
     (``out`` the results folder; ``resume`` keeps the valid records, ``force``
     discards the folder's campaign, ``continue_same`` continues a campaign of the
-    same configuration, as a rerun of the command does).
+    same configuration, as a rerun of the command does); ``work(trial, 1)`` after each
+    finished run of a method at one N inside a running trial (not on Dask).
     """
     return _run_campaign(config, _trial, trials, out, workers=workers, scheduler=scheduler, resume=resume,
                          force=force, continue_same=continue_same, validate=validate_record, progress=progress,
-                         notify=notify)
+                         notify=notify, work=work)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..campaign import report_work
 from .settings import METHOD_UPDATES, default_options, get_setting
 from .stats import summarize_run
 from .truth import load_truth, observation_steps, simulate_truth
@@ -168,6 +169,9 @@ def warm_imports() -> None:
 def run_trial(config: LorenzConfig, trial: int) -> dict:
     """Run every method at every N on trial ``trial``'s truth; the campaign record.
 
+    Reports one unit of work per finished run (method and N) to the campaign engine
+    (:func:`~wasserstein_est.experiments.campaign.report_work`).
+
     Returns
     -------
     dict
@@ -186,5 +190,6 @@ def run_trial(config: LorenzConfig, trial: int) -> dict:
             rng = np.random.default_rng(method_seed(config.seed, trial, name, N))
             runs[name][str(N)] = run_method(setting, METHOD_UPDATES[name], config.options[name][str(N)], N, xx, yy,
                                             rng)
+            report_work(1)  # one unit of progress per finished run (a long trial is not a silence)
     source = config.truth if config.truth is not None else "simulated"
     return {"trial": trial, "truth": {"source": source, "x0": xx[0].tolist()}, "runs": runs}
