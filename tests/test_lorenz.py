@@ -210,7 +210,8 @@ def test_cli_tiny_run_writes_summary(tmp_path, capsys):
     assert "| enkf |" in capsys.readouterr().out
 
 
-def test_cli_progress_is_per_run_inside_a_trial(tmp_path, capsys):
+def test_cli_progress_is_per_run_inside_a_trial(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("wasserstein_est.cli._CampaignProgress.LOG_INTERVAL", 0.0)  # every change a line
     # a log (not a terminal): one line per finished run of a method at one N, 2 methods x 2 sizes
     out = tmp_path / "run"
     assert main(["lorenz", "--ko", "8", "--burn-in", "0.5", "--ensemble-size", "4,6", "--methods", "enkf,etpf",

@@ -193,8 +193,9 @@ def test_ctrl_c_exits_130_and_keeps_only_complete_trials(tmp_path, workers):
         "(continue with --resume)"]
 
 
-def test_progress_per_setting_and_trial_with_a_time_estimate_in_a_log_file(tmp_path, capsys):
+def test_progress_per_setting_and_trial_with_a_time_estimate_in_a_log_file(tmp_path, capsys, monkeypatch):
     """Not a terminal: one whole line per finished setting (of any trial) and trial, with the time left."""
+    monkeypatch.setattr("wasserstein_est.cli._CampaignProgress.LOG_INTERVAL", 0.0)  # every change a line
     argv = ["robust", "--out", str(tmp_path), "--T", "25", "--rhos", "0.1", "--cs", "1e-4", "--trials", "2",
             "--settings", "small_fix,large_tv"]
     for workers in ("1", "2"):  # in this process, and reported back from the worker processes
@@ -223,3 +224,22 @@ def test_progress_on_a_terminal_is_one_bar_of_settings_with_the_trials_and_an_et
     assert "s/setting" in text or "setting/s" in text  # tqdm's rate, either way round
     assert re.search(r"\| [1-4]/4 \[\d\d:\d\d<\d\d:\d\d", text)  # elapsed<remaining: the time estimate
     assert "\n" not in text.replace("\r", "")  # a bar redrawn in place, no lines
+
+
+def test_log_progress_lines_are_at_most_one_per_interval_with_the_last_always(capsys):
+    from wasserstein_est.cli import _CampaignProgress
+
+    now = [0.0]
+    shown = _CampaignProgress("prog", trials=2, units_per_trial=10, unit="setting", tty=False)
+    shown.clock = lambda: now[0]
+    shown.trial_done(0, 2)  # the first line, at t = 0
+    for k in range(20):  # a unit every second: lines at t = 0, 5, 10, 15, 20 and the final state
+        now[0] += 1.0
+        shown.work(k // 10, 1.0)
+        if k in (9, 19):
+            shown.trial_done(k // 10 + 1, 2)
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln.split(", about")[0] for ln in lines] == [
+        "prog: settings done 0/20, trials done 0/2", "prog: settings done 5/20, trials done 0/2",
+        "prog: settings done 10/20, trials done 0/2", "prog: settings done 15/20, trials done 1/2",
+        "prog: settings done 20/20, trials done 1/2", "prog: settings done 20/20, trials done 2/2"]

@@ -176,9 +176,13 @@ class _CampaignProgress:
 
     On a terminal, a tqdm bar over the units (its ETA from the rate so far) with the
     trials as postfix; in a log file, one whole line per change
-    (``settings 5/24, trials 1/6 done, about 3.2 min left``), never a bar sharing a line
-    with the table.  ``units_per_trial`` = 1 counts trials only.
+    (``settings 5/24, trials 1/6 done, about 3.2 min left``), at most one every
+    :attr:`LOG_INTERVAL` seconds (the first and the last always), never a bar sharing a
+    line with the table.  ``units_per_trial`` = 1 counts trials only.
     """
+
+    #: Seconds between two progress lines in a log file (a 100-trial robust run wrote 516 lines).
+    LOG_INTERVAL = 5.0
 
     def __init__(self, prog: str, trials: int, units_per_trial: int, unit: str, tty: bool):
         import threading
@@ -192,6 +196,7 @@ class _CampaignProgress:
         self.resumed = None  # trials found finished at the start
         self.t0 = None
         self.shown = None
+        self.shown_at = None
         self.bar = None
 
     @property
@@ -239,7 +244,11 @@ class _CampaignProgress:
             return
         if (n, self.done_trials) == self.shown:
             return
-        self.shown = (n, self.done_trials)
+        now, last = self.clock(), (self.shown_at if self.shown is not None else None)
+        final = n >= self.total and self.done_trials >= self.trials
+        if last is not None and not final and now - last < self.LOG_INTERVAL:
+            return
+        self.shown, self.shown_at = (n, self.done_trials), now
         what = (f"trials done {self.done_trials}/{self.trials}" if self.upt == 1 else
                 f"{self.unit}s done {n}/{self.total}, trials done {self.done_trials}/{self.trials}")
         print(f"{self.prog}: {what}{self._eta(n)}", file=sys.stderr, flush=True)
