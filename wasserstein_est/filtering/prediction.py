@@ -45,7 +45,7 @@ from ..types.gaussian import Gaussian, GaussianMixture, check_n_samples
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
 from ..errors import SolverFailedError
 from ..linalg import cholesky_or_raise, psd_factor, symmetric_part
-from ..models.unscented import check_unscented_params, unscented_transform
+from ..models.unscented import check_unscented_params, unscented_transform_stack
 
 PREDICT_METHODS = ("exact", "first-order", "unscented", "monte-carlo")
 
@@ -713,8 +713,24 @@ def predict(belief, dynamics, *, method: str | None = None, u=None, unscented_pa
             new_covs = symmetric_part(J @ covs @ np.swapaxes(J, -1, -2) + Q)
         return _like(belief, flow(means), new_covs)
     alpha, beta, kappa = check_unscented_params(unscented_params, belief.dim)
-    out = [unscented_transform(flow, mu, P, alpha=alpha, beta=beta, kappa=kappa) for mu, P in zip(means, covs)]
-    new_covs = symmetric_part(np.stack([P for _, P in out]) + Q)
-    check_covariance(new_covs, "unscented predicted covariance (a negative sigma-point weight? check alpha, "
-                               "beta, kappa)")
-    return _like(belief, np.stack([mu for mu, _ in out]), new_covs)
+    new_means, ut_covs = unscented_transform_stack(flow, means, covs, alpha=alpha, beta=beta, kappa=kappa)
+    new_covs = symmetric_part(ut_covs + Q)
+    if not _cholesky_ok(new_covs):  # the full check decides (PSD to round-off) and names the cause
+        check_covariance(new_covs, "unscented predicted covariance (a negative sigma-point weight? check alpha, "
+                                   "beta, kappa)")
+    return _like(belief, new_means, new_covs)
+
+
+def _cholesky_ok(covs: np.ndarray) -> bool:
+    """True when every matrix of ``covs`` is finite and Cholesky-factorizable (so positive definite).
+
+    The cheap test before the eigenvalues of ``check_covariance``, which only the
+    matrices it fails need (singular, indefinite or not finite ones).
+    """
+    if not np.isfinite(covs).all():
+        return False
+    try:
+        np.linalg.cholesky(covs)
+    except np.linalg.LinAlgError:
+        return False
+    return True

@@ -225,3 +225,27 @@ def unscented_transform(fn, mean: np.ndarray, cov: np.ndarray, *, alpha: float =
     mu = wm @ out if mean_fn is None else mean_fn(out, wm)
     d = out - mu if residual_fn is None else residual_fn(out, mu)
     return mu, symmetric_part((wc[:, None] * d).T @ d)
+
+
+def unscented_transform_stack(fn, means: np.ndarray, covs: np.ndarray, *, alpha: float = 1.0, beta: float = 2.0,
+                              kappa: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    r""":func:`unscented_transform` of each component of a stack, with one call of ``fn`` on all sigma points.
+
+    For means (M, n) and covariances (M, n, n) the :math:`M (2n + 1)` sigma points go to ``fn`` as one
+    array (a mixture's prediction calls the dynamics once, not M times); per component
+
+    .. math:: \bar y_i = \sum_j W^m_j\, f(\chi_{ij}), \qquad
+              P_{y,i} = \sum_j W^c_j\, (f(\chi_{ij}) - \bar y_i)(f(\chi_{ij}) - \bar y_i)^T.
+
+    Returns
+    -------
+    means : ndarray (M, n')
+    covs : ndarray (M, n', n')
+    """
+    pts, wm, wc = sigma_points_unchecked(means, covs, alpha=alpha, beta=beta, kappa=kappa)
+    M, k, n = pts.shape
+    out = fn(pts.reshape(M * k, n))
+    out = out.reshape(M, k, out.shape[-1])
+    mu = np.einsum("j,mja->ma", wm, out)
+    d = out - mu[:, None, :]
+    return mu, symmetric_part(np.einsum("mja,mjb->mab", wc[None, :, None] * d, d))

@@ -306,11 +306,41 @@ def kl_inflation(P, c: float) -> tuple[np.ndarray, float]:
         raise ValueError(f"P must be positive definite; smallest eigenvalue {p[0]:.3g}")
     if c == 0.0:
         return P.copy(), 0.0
-    pmax = p[-1]
+    return inflation_from_eigh(p, U, c)
 
-    def excess(u):  # u = theta * pmax in (0, 1); increasing from -c to +inf
-        a = u * p / pmax
-        return float(np.sum(a / (1.0 - a) + np.log1p(-a)) - c)
+
+#: Up to this dimension the secular function of :func:`inflation_from_eigh` is summed in Python floats
+#: (~1 us a call at n = 2, against ~25 us for the NumPy expression it replaces; brentq calls it ~17 times).
+SCALAR_SUM_MAX_DIM = 32
+
+
+def inflation_from_eigh(p: np.ndarray, U: np.ndarray, c: float) -> tuple[np.ndarray, float]:
+    r""":func:`kl_inflation` from the eigendecomposition :math:`P = U \mathrm{diag}(p) U^T` (``p`` ascending, > 0) and ``c > 0``.
+
+    No validation (for callers that checked ``P`` and ``c``).  The root in :math:`u = \theta p_{\max} \in (0, 1)`
+    of :math:`\sum_i a_i/(1 - a_i) + \log(1 - a_i) = c`, :math:`a_i = u\, p_i / p_{\max}`, by Brent's method.
+
+    Raises
+    ------
+    ValueError
+        If ``c`` is so large that the root lies within 1e-16 of :math:`u = 1`.
+    """
+    pmax = float(p[-1])
+    ratio = p / pmax
+    if ratio.shape[0] <= SCALAR_SUM_MAX_DIM:
+        r = ratio.tolist()
+        log1p = math.log1p
+
+        def excess(u):  # u = theta * pmax in (0, 1); increasing from -c to +inf
+            total = -c
+            for ri in r:
+                a = u * ri
+                total += a / (1.0 - a) + log1p(-a)
+            return total
+    else:
+        def excess(u):
+            a = u * ratio
+            return float(np.sum(a / (1.0 - a) + np.log1p(-a)) - c)
 
     hi = 1.0 - 1e-16
     if excess(hi) <= 0.0:  # the left side exceeds 1e16 there: only an absurd c gets here
@@ -384,9 +414,10 @@ def kl_robust_update(prior: Gaussian, meas, y, c: float) -> RobustStep:
     """
     check_gaussian_pair(prior, meas)
     c_f = check_nonnegative(c, "c", "the relative-entropy tolerance")
-    if np.linalg.eigvalsh(prior.cov)[0] <= 0:
+    p, U = np.linalg.eigh(prior.cov)  # a Gaussian's covariance is validated: symmetric, finite, PSD
+    if not p[0] > 0:
         raise ValueError("prior.cov must be positive definite for the KL-robust update; it is singular")
-    V, theta = kl_inflation(prior.cov, c_f)
+    V, theta = (prior.cov.copy(), 0.0) if c_f == 0.0 else inflation_from_eigh(p, U, c_f)
     k = kalman_step(Gaussian._trusted(prior.mean, V), meas, y)
     return RobustStep(k.posterior, k.gain, "optimal", _nominal_loglik(k.innovation, meas.C @ prior.cov @ meas.C.T + meas.R),
                       {"theta": theta, "V": V})
