@@ -123,6 +123,14 @@ def test_gain_is_invariant_bit_for_bit_under_powers_of_four():
     assert np.array_equal(scaled.G, base.G)
 
 
+def test_batch_finishes_a_large_radius_in_gain_space():
+    mu, S, n = _unit_problem(4, 2, seed=5)
+    res = wdr_frank_wolfe_batch(np.zeros((2, 4)), np.stack([S, S]), n, [0.5, 1e4])
+    single = we.wdr_frank_wolfe(mu, S, n, 1e4)
+    assert res["converged"].all() and res["gap"][1] <= 1e-12 * res["objective"][1]
+    np.testing.assert_allclose(res["G"][1], single.G, rtol=0, atol=1e-9 * np.abs(single.G).max())
+
+
 def test_batch_certificate_and_rho_zero_rows():
     mu, S, n = _problem(4, 2, seed=4)
     rhos = [0.0, 0.3, 1.0]
@@ -223,13 +231,15 @@ def test_solve_checked_rejects_an_unknown_backend():
         solve_checked(mu, S, n, 0.1, backend="cuda")
 
 
-def test_robust_campaign_with_a_huge_radius_is_a_one_line_error(tmp_path, capsys):
+def test_robust_campaign_with_a_huge_radius_runs(tmp_path, capsys):
+    """rho = 1e6 ran 61 s and ended in "did not converge"; the batched Frank-Wolfe now finishes a stalled
+    problem in gain space (gain_space_solve), so the campaign completes."""
     from wasserstein_est.cli import main
 
     rc = main(["robust", "--rhos", "1e6", "--T", "5", "--trials", "1", "--workers", "1", "--settings", "large_tv",
                "--out", str(tmp_path / "r"), "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 2 and "did not converge" in err and "rho = 1e+06" in err and len(err.strip().splitlines()) == 1
+    assert rc == 0 and "did not converge" not in err
 
 
 def test_compare_refuses_large_robust_instances_by_size_and_ill_scaled_sdps():
@@ -244,7 +254,8 @@ def test_compare_refuses_large_robust_instances_by_size_and_ill_scaled_sdps():
     far = RobustProblem("far", "", mu, S, n, 1e6, 1.0, 1.0, "m")
     rows = compare_robust([far], ["CLARABEL"])
     assert rows[1]["status"] == "skipped" and "rho^2" in rows[1]["error"]
-    assert rows[0]["status"].startswith("max_iter")  # Frank-Wolfe says it did not converge
+    # the default solver converges at this radius (the gain-space root); the file's reference (1.0) is made up
+    assert rows[0]["status"].startswith("optimal") and "off by" in rows[0]["status"]
 
 
 def test_compare_cvxopt_rows_are_accurate_or_say_so():
@@ -289,3 +300,97 @@ def test_shared_covariance_recursions_are_exact_per_radius_and_per_block():
                                rtol=1e-12)
     np.testing.assert_allclose(one[0]["errors"]["large_tv"]["kl"]["0.0002"], alone[0]["errors"]["large_tv"]["kl"]["0.0002"],
                                rtol=1e-12)
+
+
+# --- large radii: the gain-space root and the asymptotic closed form (issue 19) ---------------------------
+
+def _unit_problem(d, n, seed):
+    """A problem at unit scale (tr Sigma / d a power of 4 near 1), so that rho is the radius unit_scale sees."""
+    from wasserstein_est.updates.robust.frank_wolfe import unit_scale
+
+    mu, S, _ = _problem(d, n, seed)
+    return mu, S / unit_scale(S), n
+
+
+@pytest.mark.parametrize("d,n,rho", [(3, 2, 15.0), (4, 2, 30.0), (6, 3, 60.0)])
+def test_large_radius_gain_space_root_equals_converged_frank_wolfe(d, n, rho):
+    """Where Frank-Wolfe still converges (hundreds to thousands of steps), the gain-space root that replaces
+    it from rho = 10 (unit scale) gives the same gain; both are certified, and the worst case of the gain
+    by the scalar dual (independent of the oracle) is the objective plus at most the certificate."""
+    from wasserstein_est.updates.robust.frank_wolfe import _fw_iterate
+
+    mu, S, n = _unit_problem(d, n, seed=d)
+    r = we.wdr_frank_wolfe(mu, S, n, rho)
+    assert r.status == "optimal" and r.method == "gain-space root (large radius)" and r.iterations < 200
+    S_fw, G_fw, obj_fw, gap_fw, k, status, _ = _fw_iterate(S, n, rho, 1e-13, 50_000, "exact", None, False)
+    assert status == "optimal"
+    # the objective is flat at the optimum: with H = G rho / sqrt(tr Sxx) (O(1) coordinates, O(1) curvature)
+    # a gap of 1e-13 f ~ 1e-13 rho^2 pins Frank-Wolfe's H only to ~3e-7 rho (1e-5 at rho = 30); the root's
+    # gradient is 1e-9 in H.  So the comparison is at Frank-Wolfe's accuracy.
+    np.testing.assert_allclose(r.G, G_fw, rtol=0, atol=1e-6 * rho * np.abs(G_fw).max())
+    assert r.objective == pytest.approx(obj_fw, rel=1e-11)
+    assert scalar_dual(r.G, S, n, rho) <= r.objective + r.gap + 1e-9 * r.objective
+
+
+def test_large_radius_against_the_sdp():
+    from wasserstein_est.programs.wdr_sdp import solve_wdr_sdp
+
+    mu, S, n = _unit_problem(3, 2, seed=3)
+    r = we.wdr_frank_wolfe(mu, S, n, 30.0)
+    sdp = solve_wdr_sdp(mu, S, n, 30.0)
+    assert r.status == "optimal"
+    assert r.objective == pytest.approx(sdp.objective, rel=1e-7)  # Clarabel's accuracy at this radius
+    np.testing.assert_allclose(r.G, sdp.G, rtol=0, atol=1e-3 * np.abs(r.G).max())
+
+
+@pytest.mark.parametrize("d,n", [(3, 2), (4, 2), (6, 3), (10, 5)])
+def test_huge_radius_converges_to_the_asymptotic_closed_form(d, n):
+    r"""At rho >> |Sigma| the minimax gain is sqrt(tr Sxx) Sxx^-1 Sxy / rho + O(1/rho^2) and the value
+    (rho + sqrt(tr Sxx))^2 - tr(Syx Sxx^-1 Sxy) + O(1/rho) (the expansion in asymptotic_gain's docstring):
+    the relative gain error of the closed form must fall like 1/rho (a factor 100 from 1e5 to 1e7), which
+    an error of the solver would not do."""
+    from wasserstein_est.updates.robust.frank_wolfe import asymptotic_gain, asymptotic_value
+
+    mu, S, n = _unit_problem(d, n, seed=d + 1)
+    errs = []
+    for rho in (1e5, 1e7):
+        r = we.wdr_frank_wolfe(mu, S, n, rho)
+        assert r.status == "optimal" and r.relative_gap <= 1e-12
+        G_as = asymptotic_gain(S, n, rho)
+        errs.append(np.abs(r.G - G_as).max() / np.abs(G_as).max())
+        # O(1/rho), plus the value's certified accuracy (1e-12 relative: 1e-2 at f = 1e10)
+        assert abs(r.objective - asymptotic_value(S, n, rho)) <= 100.0 / rho * np.trace(S) + 2e-12 * r.objective
+    assert errs[0] < 50.0 / 1e5
+    assert errs[1] == pytest.approx(errs[0] / 100, rel=0.05)
+
+
+def test_large_radius_is_unit_free_and_refused_beyond_the_limit():
+    from wasserstein_est.updates.robust.frank_wolfe import MAX_UNIT_RADIUS
+
+    mu, S, n = _unit_problem(4, 2, seed=4)
+    base = we.wdr_frank_wolfe(mu, S, n, 1e4)
+    for factor in (1e-12, 3.0, 1e50):
+        scaled = we.wdr_frank_wolfe(mu, S * factor, n, 1e4 * np.sqrt(factor))
+        assert scaled.status == "optimal"
+        np.testing.assert_allclose(scaled.G, base.G, rtol=0, atol=1e-9 * np.abs(base.G).max())
+    with pytest.raises(ValueError, match=r"rho = .* times the scale of Sigma .* below float64's resolution"):
+        we.wdr_frank_wolfe(mu, S, n, 4 * MAX_UNIT_RADIUS)
+    with pytest.raises(ValueError, match=r"times the scale of Sigma"):
+        wdr_update(we.Gaussian([0.0], [[1.0]]), we.LinearMeasurement([[1.0]], [[1.0]]), [0.3], rho=1e13)
+
+
+def test_run_filter_at_a_large_radius_is_optimal_at_every_step():
+    """rho = 1e3 on covariances ~1: every step used to stall (10^4 iterations, then the SDP, which Clarabel
+    calls unbounded at 1e6); now each step is certified optimal, without a fallback warning."""
+    belief = we.Gaussian(np.zeros(2), np.eye(2))
+    dyn = we.LinearDynamics([[1.0, 0.1], [0.0, 1.0]], 0.01 * np.eye(2))
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    ys = np.random.default_rng(0).standard_normal((20, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", WDRFallbackWarning)
+        run = we.run_filter(belief, dyn, meas, ys, update="wdr", rho=1e3)
+    assert run.statuses == ("optimal",) * 20
+    # each step's gain against its own Frank-Wolfe-free reference: the scalar dual is minimal there
+    res = run.results[-1]
+    S = res.extras["S"]
+    assert np.all(np.isfinite(run.means)) and np.trace(S[:2, :2]) > 1e5

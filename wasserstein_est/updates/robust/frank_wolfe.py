@@ -84,6 +84,19 @@ Departures from the authors' ``Frank_Wolfe.m``
   ``max_iter`` is stopped early with status ``"max_iter"`` (and a valid certificate) instead of running to
   the limit.  Callers must not use such an answer: :func:`~wasserstein_est.wdr_update`
   falls back to the SDP or raises.
+- Large radii: Frank-Wolfe's rate degrades with the radius because the scaled ball
+  :math:`\mathcal B_\rho / \rho^2` tends to the spectraplex :math:`\{X \succeq 0: \mathrm{tr}\,X \le 1\}`, whose
+  flat faces leave the maximizer undetermined to leading order; the gain is decided by the
+  :math:`O(\rho)` terms.  From :data:`GAIN_SPACE_RADIUS` on (unit scale) the default solver minimizes the
+  oracle's value over the gain instead (:func:`gain_space_solve`, convex, O(1) in the coordinates
+  :math:`G \rho / \sqrt{\mathrm{tr}\,\Sigma_{xx}}`) from the leading-order closed form
+  (:func:`asymptotic_gain`), with its own duality-gap certificate; a Frank-Wolfe run stopped by the stall rule
+  below that radius is finished the same way.  Beyond :data:`MAX_UNIT_RADIUS` the call raises ValueError.  (A
+  relative gap of 1e-12 pins Frank-Wolfe's gain only to ~3e-7 rho relative at radius rho: at 1e3 its
+  "optimal" gains were 1e-4 off; the gain-space root's are accurate to round-off.)
+- The secular equation's gaps :math:`\lambda_1 - \lambda_i` are taken from the squared singular values
+  (:math:`\sigma_1^2 - \sigma_i^2`), not as differences of :math:`1 + \sigma^2` (which rounds away
+  :math:`\sigma^2 < \varepsilon`, a relative error ~eps * rho in the oracle at radius rho).
 - Backends: the NumPy iteration, and the same iteration compiled by Numba
   (:mod:`wasserstein_est.updates.robust._fw_numba`, when installed; the filter loops use it), which a small
   problem needs: NumPy's ~1 us per call times ~40 calls an iteration is most of an update's cost at
@@ -118,6 +131,19 @@ STALL_START = 200
 STALL_WINDOW = 100
 #: The stall rule stops a problem only if even this many times its measured rate would not reach the tolerance.
 STALL_SLACK = 3.0
+#: From this radius on (at unit scale, :func:`unit_scale`) the default solver (``step="exact"``) works in
+#: gain space (:func:`gain_space_solve`) from the large-radius closed form (:func:`asymptotic_gain`): Frank-Wolfe
+#: needs 250 steps at 10, ~1600 at 100 and stalls from 1e3 on, the gain-space root 10-100 oracle calls.
+GAIN_SPACE_RADIUS = 10.0
+#: The largest radius (at unit scale) solved.  The gain-space solve's gain matches the closed form's
+#: O(1/rho) expansion to round-off up to 1e14 (measured, d = 3 ... 10); but the gain changes the worst-case
+#: MSE (~rho^2) only by O(1), a relative 1/rho^2 = 1e-24 here, far below float64's resolution of it, so no
+#: certificate can tell gains apart; beyond, the call raises ValueError (the gain is then within 1e-12 of
+#: zero relative to the nominal one, and :func:`asymptotic_gain` is accurate to O(1 / rho)).
+MAX_UNIT_RADIUS = 1e12
+#: The gain-space root is accepted when its gradient (in the O(1) coordinates H = G rho / sqrt(tr Sigma_xx))
+#: is below this, besides the duality-gap certificate.
+GAIN_GRAD_TOL = 1e-9
 
 
 @functools.lru_cache(maxsize=1)
@@ -299,16 +325,19 @@ def _gain_directions(G: np.ndarray):
     return U, sv * sv, Vt.T * sv
 
 
-def _secular_t(lam, s, lam1, rho):
+def _secular_t(lam, s, lam1, rho, delta=None):
     r"""The root :math:`t = \gamma - \lambda_1 > 0` of :math:`\sum_i s_i \lambda_i^2 / (t + \lambda_1 - \lambda_i)^2 = \rho^2`.
 
     In :math:`t` rather than :math:`\gamma`: at a large radius :math:`\gamma - \lambda_1 \sim \rho^{-1}`
     and :math:`\gamma - \lambda_i` would lose its digits to cancellation.  Safeguarded Newton on the
     decreasing :math:`\rho^{-1} - \varphi(t)^{-1/2}` (linear in :math:`t` when one term dominates) inside
     the bracket :math:`\max_i(\lambda_i \sqrt{s_i}/\rho - \delta_i) \le t \le \lambda_1 \sqrt{\sum_i s_i}/\rho`.
-    ``lam``, ``s`` are Python lists (a few terms) or arrays.
+    ``lam``, ``s`` are Python lists (a few terms) or arrays; ``delta`` the gaps :math:`\lambda_1 - \lambda_i`
+    if the caller has them more accurately than the differences (at a large radius :math:`\lambda_i =
+    1 + \sigma_i^2` with :math:`\sigma_i^2 \sim \rho^{-2}` below the rounding of 1).
     """
-    delta = [lam1 - li for li in lam]
+    if delta is None:
+        delta = [lam1 - li for li in lam]
     lo = max(max(li * math.sqrt(si) / rho - di for li, si, di in zip(lam, s, delta)), 0.0)
     hi = lam1 * math.sqrt(sum(s)) / rho
     inv_rho = 1.0 / rho
@@ -359,8 +388,12 @@ def _oracle(Sig: np.ndarray, n: int, G: np.ndarray, rho: float, tr_xx: float):
         lam_l.append(1.0)
         s.append(s0)
     lam1 = max(lam_l)
-    t = _secular_t(lam_l, s, lam1, rho)
-    c = [li / (t + lam1 - li) for li in lam_l]
+    # the gaps from the squared singular values: 1 + sigma^2 loses sigma^2 < eps to rounding
+    sig_l = sig2.tolist() + ([0.0] if block else [])
+    top = max(sig_l)
+    delta = [top - v for v in sig_l]
+    t = _secular_t(lam_l, s, lam1, rho, delta)
+    c = [li / (t + di) for li, di in zip(lam_l, delta)]
     c0 = c.pop() if block else 0.0
     e = np.empty(2 * r)
     e[:r] = -c0
@@ -528,6 +561,112 @@ def _fw_iterate(Sig, n, rho, tol, max_iter, step, G_warm, record):
         k += 1
 
 
+def asymptotic_gain(Sigma: np.ndarray, n: int, rho: float) -> np.ndarray:
+    r"""The robust gain to leading order at a large radius: :math:`G \approx \sqrt{\mathrm{tr}\,\Sigma_{xx}}\, \Sigma_{xx}^{-1} \Sigma_{xy} / \rho`.
+
+    Derivation.  For a gain :math:`G`, with :math:`A = [I, -G]`, :math:`N = A A^T = I + G G^T` and
+    :math:`Q = A \Sigma A^T` (the error covariance of :math:`G` under the nominal), the linear oracle's value
+    (the worst case of :math:`G` over the Gelbrich ball) is, by the push-through identity,
+
+    .. math:: \varphi(G) = \gamma^2\, \mathrm{tr}\big((\gamma I - N)^{-2} Q\big), \qquad
+              \mathrm{tr}\big(N (\gamma I - N)^{-2} Q\big) = \rho^2, \quad \gamma > \lambda_{\max}(N),
+
+    and the robust gain minimizes it.  With :math:`G = H/\rho`, :math:`\gamma = 1 + \tau/\rho` and
+    :math:`q_0 = \mathrm{tr}\,\Sigma_{xx}`, expanding in :math:`1/\rho` gives :math:`\tau = \sqrt{q_0} + O(1/\rho)` and
+
+    .. math:: \varphi = (\rho + \sqrt{q_0})^2 + \mathrm{tr}(H^T \Sigma_{xx} H)/q_0
+              - 2\, \mathrm{tr}(H \Sigma_{yx})/\sqrt{q_0} + O(1/\rho),
+
+    a quadratic in :math:`H` minimized by :math:`H = \sqrt{q_0}\, \Sigma_{xx}^{-1} \Sigma_{xy}`; the minimax
+    value is :math:`(\rho + \sqrt{q_0})^2 - \mathrm{tr}(\Sigma_{yx} \Sigma_{xx}^{-1} \Sigma_{xy}) + O(1/\rho)`
+    (:func:`asymptotic_value`).  The least-favorable covariance inflates x by about :math:`\rho/\sqrt{q_0}` and
+    decorrelates it from y: the robust estimate tends to the prior mean.  Relative error :math:`O(1/\rho)`
+    (measured: 1.7 / rho to 11 / rho at unit scale, d = 3 ... 10, against the SDP and the gain-space solve).
+
+    Parameters
+    ----------
+    Sigma : ndarray (d, d)
+        Nominal covariance, positive definite (not validated).
+    n : int
+    rho : float
+        Radius, > 0.
+
+    Returns
+    -------
+    ndarray (n, d - n)
+    """
+    Sxx = Sigma[:n, :n]
+    return math.sqrt(float(np.trace(Sxx))) * np.linalg.solve(Sxx, Sigma[:n, n:]) / rho
+
+
+def asymptotic_value(Sigma: np.ndarray, n: int, rho: float) -> float:
+    r"""The minimax MSE to :math:`O(1/\rho)`: :math:`(\rho + \sqrt{\mathrm{tr}\,\Sigma_{xx}})^2 - \mathrm{tr}(\Sigma_{yx} \Sigma_{xx}^{-1} \Sigma_{xy})` (see :func:`asymptotic_gain`)."""
+    Sxx, Sxy = Sigma[:n, :n], Sigma[:n, n:]
+    return (rho + math.sqrt(float(np.trace(Sxx)))) ** 2 - float(np.sum(Sxy * np.linalg.solve(Sxx, Sxy)))
+
+
+def gain_space_solve(Sig: np.ndarray, n: int, rho: float, tol: float, G0: np.ndarray | None = None):
+    r"""The robust gain as the minimizer of the oracle's value :math:`\varphi(G)` (unit-scale problem).
+
+    :math:`\varphi(G) = \max_{S \in \mathcal B_\rho} \langle D(G), S\rangle` is convex in :math:`G`, and by
+    Danskin's theorem :math:`\nabla \varphi(G) = 2 (G L_{yy} - L_{xy})` with :math:`L = L(G)` the oracle's
+    answer (:func:`linear_oracle`): its root is the Nash equilibrium :math:`G = L_{xy} L_{yy}^{-1}`.  The
+    root is found by MINPACK's hybrid method (:func:`scipy.optimize.root`, ``"hybr"``) in the coordinates
+    :math:`H = G \rho / \sqrt{\mathrm{tr}\,\Sigma_{xx}}`, in which the problem is O(1) at every large radius
+    (:func:`asymptotic_gain`), from ``G0`` (default: the asymptotic gain).  The certificate is
+
+    .. math:: \varphi(G) - f(L) = \mathrm{tr}\big((G - G_L) L_{yy} (G - G_L)^T\big) \;\ge\;
+              \max\big(\varphi(G) - \varphi^\star,\; f^\star - f(L)\big), \qquad G_L = L_{xy} L_{yy}^{-1},
+
+    so :math:`G`'s worst-case MSE is within it of the minimax value and :math:`L` is a feasible point
+    within it of the optimum.
+
+    Returns
+    -------
+    S, G, objective, gap, evaluations, status
+        ``S = L(G)``, the objective :math:`f(S)`, the certificate, the oracle calls, and ``"optimal"``
+        when the certificate is at most ``tol * objective`` and the gradient (in ``H``) at most
+        :data:`GAIN_GRAD_TOL`, else ``"max_iter"``.
+    """
+    from scipy.optimize import root
+
+    d = Sig.shape[0]
+    m = d - n
+    tr_xx = float(np.trace(Sig[:n, :n]))
+    kappa = math.sqrt(tr_xx) / rho
+    if G0 is None:
+        G0 = asymptotic_gain(Sig, n, rho)
+    calls = [0]
+
+    def grad(h):
+        G = kappa * h.reshape(n, m)
+        L = _oracle(Sig, n, G, rho, tr_xx)[0]
+        calls[0] += 1
+        return (2.0 * kappa * (G @ L[n:, n:] - L[:n, n:])).ravel()
+
+    with np.errstate(all="ignore"):
+        sol = root(grad, (G0 / kappa).ravel(), method="hybr", options={"xtol": 1e-14})
+    G = kappa * sol.x.reshape(n, m)
+    L = _oracle(Sig, n, G, rho, tr_xx)[0]
+    G_L, obj = bayes_gain(L, n)
+    dG = G - G_L
+    gap = float(np.sum((dG @ L[n:, n:]) * dG))
+    ok = (np.all(np.isfinite(sol.fun)) and float(np.max(np.abs(sol.fun))) <= GAIN_GRAD_TOL
+          and gap <= tol * obj)
+    return L, G, obj, gap, calls[0] + 1, "optimal" if ok else "max_iter"
+
+
+def check_unit_radius(rho_unit: float, s: float) -> None:
+    """ValueError when the radius at unit scale exceeds :data:`MAX_UNIT_RADIUS` (see there)."""
+    if rho_unit > MAX_UNIT_RADIUS:
+        raise ValueError(
+            f"rho = {rho_unit * math.sqrt(s):.3g} is {rho_unit:.3g} times the scale of Sigma (sqrt(tr Sigma / d) ~ "
+            f"{math.sqrt(s):.3g}); beyond {MAX_UNIT_RADIUS:g} times the gain's effect on the worst-case MSE is "
+            "below float64's resolution of it (a relative 1/rho^2).  There the robust estimate is x = mu_x + G (y - mu_y) with "
+            "G = sqrt(tr Sigma_xx) Sigma_xx^-1 Sigma_xy / rho to relative O(scale / rho) "
+            "(wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain); or pass a smaller rho")
+
+
 def wdr_frank_wolfe(
     mu,
     Sigma,
@@ -583,12 +722,21 @@ def wdr_frank_wolfe(
     ValueError
         On a non-finite or mis-shaped ``mu``/``Sigma``, a ``Sigma`` that is not
         symmetric positive definite, ``n`` outside ``[1, d)``, a negative
-        ``rho``, or bad ``tol``/``max_iter``/``step``/``warm_start``.
+        ``rho``, or bad ``tol``/``max_iter``/``step``/``warm_start``; a radius above
+        :data:`~wasserstein_est.updates.robust.frank_wolfe.MAX_UNIT_RADIUS` times the scale
+        :math:`\sqrt{\mathrm{tr}\,\Sigma / d}` (the message gives the leading-order gain).
 
     Notes
     -----
     The solve runs at unit scale (:func:`~wasserstein_est.updates.robust.frank_wolfe.unit_scale`: :math:`\Sigma / s`, :math:`\rho / \sqrt s`,
     exact powers of two) and scales back (:math:`S^\star s`), so the gain does not depend on the units.
+
+    Large radii (``step="exact"``): from :data:`~wasserstein_est.updates.robust.frank_wolfe.GAIN_SPACE_RADIUS`
+    times the scale on, the solver is the gain-space root
+    (:func:`~wasserstein_est.updates.robust.frank_wolfe.gain_space_solve`, ``method`` says so; ``iterations``
+    counts its oracle calls, ``max_iter`` does not bound it), which converges where Frank-Wolfe stalls;
+    as :math:`\rho \to \infty`, :math:`G \to \sqrt{\mathrm{tr}\,\Sigma_{xx}}\, \Sigma_{xx}^{-1} \Sigma_{xy} / \rho`
+    (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`).
 
     Examples
     --------
@@ -655,10 +803,16 @@ def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, 
                          {"objective": np.array([obj]), "gap": np.array([0.0]), "step": np.array([])},
                          {"total": time.perf_counter() - t0})
     s = unit_scale(Sig)
+    rho_u = rho / math.sqrt(s)
+    check_unit_radius(rho_u, s)
     kernel = compiled_kernel() if backend != "numpy" and step == "exact" else None
     if backend == "numba" and kernel is None:
         raise ValueError("backend='numba' needs Numba (pip install numba) and step='exact'")
-    if kernel is not None:
+    if step == "exact" and rho_u >= GAIN_SPACE_RADIUS:  # Frank-Wolfe's rate degrades with the radius
+        S, G, obj, gap, k, status = gain_space_solve(Sig / s, n, rho_u, tol, G_warm)
+        objs, gaps, steps = [obj], [gap], []
+        method = "gain-space root (large radius)"
+    elif kernel is not None:
         Gw = np.zeros((n, Sig.shape[0] - n)) if G_warm is None else np.ascontiguousarray(G_warm, dtype=float)
         S, G, obj, gap, k, ok = kernel(Sig / s, n, rho / math.sqrt(s), tol, max_iter, Gw, G_warm is not None,
                                      STALL_START, STALL_WINDOW, STALL_SLACK)
@@ -668,6 +822,14 @@ def solve_checked(muv, Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER, 
     else:
         S, G, obj, gap, k, status, (objs, gaps, steps) = _fw_iterate(Sig / s, n, rho / math.sqrt(s), tol,
                                                                     max_iter, step, G_warm, record)
+    if status == "max_iter" and step == "exact" and rho_u < GAIN_SPACE_RADIUS and k < max_iter:
+        # stopped by the stall rule (not the user's max_iter): its gain starts the gain-space root
+        S2, G2, obj2, gap2, k2, status2 = gain_space_solve(Sig / s, n, rho_u, tol, G)
+        if status2 == "optimal":
+            S, G, obj, gap, status = S2, G2, obj2, gap2, status2
+            k += k2
+            objs, gaps = objs + [obj], gaps + [gap]
+            method += " + gain-space root"
     history = {"objective": s * np.array(objs), "gap": s * np.array(gaps), "step": np.array(steps)} if record else {}
     return WDRResult(s * S, G, muv[:n] - G @ muv[n:], muv, s * obj, s * max(gap, 0.0), k, status, method, history,
                      {"total": time.perf_counter() - t0})
@@ -852,6 +1014,13 @@ def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER,
         G = np.where(todo[:, None, None], G_new, G)
         obj = np.where(todo, obj_new, obj)
         iters += todo
+    for i in np.flatnonzero(active & ~converged):  # stalled (a large radius): finish in gain space
+        if rh[i] > MAX_UNIT_RADIUS:
+            continue
+        S2, G2, obj2, gap2, k2, status2 = gain_space_solve(Sg[i], n, float(rh[i]), tol, G[i])
+        if status2 == "optimal":
+            S[i], G[i], obj[i], gap[i], converged[i] = S2, G2, obj2, gap2, True
+            iters[i] += k2
     return {"S": S * scale[:, None, None], "G": G, "objective": obj * scale, "gap": np.clip(gap, 0.0, None) * scale,
             "iterations": iters, "converged": converged}
 
