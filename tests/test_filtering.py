@@ -266,3 +266,22 @@ def test_run_filter_input_validation():
     for call, pattern in cases:
         with pytest.raises(ValueError, match=pattern):
             call()
+
+
+def test_progress_is_called_after_every_step_of_the_general_and_wdr_loops():
+    """Long runs of costly updates can be watched: progress(k, T) after each step, k = 1 ... T."""
+    import wasserstein_est as we
+
+    dyn = we.LinearDynamics([[1.0, 0.1], [0.0, 1.0]], 0.01 * np.eye(2))
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    ys = [[0.1], None, [0.3], [0.2]]
+    mix = we.GaussianMixture([0.5, 0.5], [[0.0, 0.0], [1.0, 0.0]], [np.eye(2)] * 2)
+    for belief, update, kw in [(mix, "gsf", {}), (we.Gaussian([0.0, 0.0], np.eye(2)), "wdr", {"rho": 0.1}),
+                               (we.Gaussian([0.0, 0.0], np.eye(2)), "kl_robust", {"c": 0.01})]:
+        seen = []
+        run = we.run_filter(belief, dyn, meas, ys, update=update, progress=lambda k, T: seen.append((k, T)), **kw)
+        assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]
+        plain = we.run_filter(belief, dyn, meas, ys, update=update, **kw)
+        np.testing.assert_array_equal(run.means, plain.means)  # watching changes nothing
+    with pytest.raises(ValueError, match="progress must be a callable progress"):
+        we.run_filter(mix, dyn, meas, ys, update="gsf", progress=10)

@@ -125,3 +125,25 @@ def test_program_input_validation():
     with pytest.raises(ValueError, match="prior_mixture must be a GaussianMixture"):
         solve_gsf_bound(g, meas)
     assert isinstance(LinearMapW2Program(1, 1, 1).problem, cp.Problem)
+
+
+@pytest.mark.parametrize("M,n,m", [(3, 2, 1), (4, 3, 2)])
+def test_gsf_bound_per_component_equals_the_joint_program(M, n, m):
+    """The bound is separable: the M one-component solves (what solve_gsf_bound runs) give the joint
+    program's optimum and gains, to the solver's tolerance."""
+    from wasserstein_est.linalg import psd_factor
+    from wasserstein_est.programs.linear_map import LinearMapW2Program, solve_per_component
+
+    rng = np.random.default_rng(M + n)
+    C = rng.standard_normal((M, m, n))  # per-component sensors, as after a linearization
+    S = np.stack([we.joint_second_moment(we.Gaussian(rng.standard_normal(n), random_spd(rng, n)),
+                                         we.LinearMeasurement(C[i], random_spd(rng, m))) for i in range(M)])
+    F = psd_factor(S)
+    joint = LinearMapW2Program(M, n, m)
+    joint.set_data(F, C)
+    ref = joint.solve()
+    split = solve_per_component(F, C)
+    assert split["status"] == ref["status"] == "optimal"
+    assert split["objective"] == pytest.approx(ref["objective"], rel=1e-9)
+    np.testing.assert_allclose(split["H"], ref["H"], atol=1e-7)
+    np.testing.assert_allclose(split["G"], ref["G"], atol=1e-7)

@@ -339,7 +339,7 @@ def _predict_options(method, options: dict | None) -> dict:
 
 def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: str | None = None,
                update_first: bool = False, controls=None, predict_options: dict | None = None,
-               **update_kwargs) -> FilterRun:
+               progress: Callable[[int, int], None] | None = None, **update_kwargs) -> FilterRun:
     r"""Run predict/update over the measurements ``ys``.
 
     .. math::
@@ -390,6 +390,11 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         Further options of :func:`~wasserstein_est.predict` (``unscented_params``; for Monte Carlo
         ``n_samples``, ``n_components``, ``rng``, EM options).  ``rng`` is
         turned into one Generator for the whole run.
+    progress : callable, optional
+        ``progress(k, T)``, called after each step k = 1, ..., T of the general loop (every update
+        but the Kalman fast path, which runs at ~10-40 us a step and does not call it): a way to watch a
+        long run of a costly update (see Notes), e.g. ``progress=lambda k, T: k % 1000 or print(k, T)``.
+        What it returns is ignored; an exception it raises stops the run.
     **update_kwargs
         Passed to every update call (e.g. ``linearization="first-order"``,
         ``covariance_form``, ``trust_region``; ``rho=`` for ``"wdr"``, ``c=``
@@ -432,6 +437,13 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     The update's ``log_likelihood`` must be a finite float or None: a NaN or
     inf from a user update is refused (ValueError naming the step).
 
+    Cost per step (2-D state, scalar sensor, one core; ``benchmarks/bench_long_runs.py``, where the
+    current numbers are): the Kalman fast path ~10-20 us; ``"gsf"`` (5 components), ``"kl_robust"``,
+    ``"wdr"`` and nonlinear dynamics (unscented prediction) some 100-400 us, i.e. 10-40 s per 1e5
+    steps; ``"ngsf"`` solves an NLP per step (Ipopt, ~60 % of its ~5 ms) and ``"w2map"`` fits a map on
+    joint samples per step (~10-30 ms): a 1e5-step run of either takes minutes to an hour, so pass
+    ``progress`` to watch it.
+
     Examples
     --------
     >>> import numpy as np, wasserstein_est as we
@@ -456,6 +468,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         raise ValueError(f"belief must be a Gaussian, a GaussianMixture or an Ensemble; got {type(belief).__name__}")
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be a callable progress(k, T) or None; got {type(progress).__name__}")
     upd = resolve_update(update)
     check_update_kwargs(update, upd, update_kwargs)
     rows = _rows(ys, "ys")
@@ -494,7 +508,7 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     if (head is None and upd is wdr_update and type(belief) is Gaussian and type(dynamics) is LinearDynamics
             and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
             and belief.dim == dynamics.dim_state == meas.dim_state and not opts):
-        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, **update_kwargs)
+        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, progress, **update_kwargs)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
@@ -526,6 +540,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         statuses.append(status)
         results.append(res)
         belief = step_predict(post, k) if update_first and k < T - 1 else post
+        if progress is not None:
+            progress(k + 1, T)
     return _filter_run(priors, posts, lls, statuses, results, rows)
 
 
@@ -552,7 +568,7 @@ def _check_kalman_options(covariance_form: str = "joseph", linearization: str = 
 
 
 def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
-                    update_first: bool, *, rho, method: str = "frank-wolfe", warm_start=None,
+                    update_first: bool, progress=None, *, rho, method: str = "frank-wolfe", warm_start=None,
                     unconverged: str = "sdp", **options) -> FilterRun:
     """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Wasserstein update.
 
@@ -587,6 +603,8 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
         priors[k] = prior
         if rows[k] is None:
             posts[k] = prior
+            if progress is not None:
+                progress(k + 1, T)
             continue
         try:
             y = meas.check_y(rows[k])
@@ -602,6 +620,8 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
         G = out.gain
         posts[k], lls[k], statuses[k], results[k] = out.posterior, out.log_likelihood, out.status, out
         x, P = out.posterior.mean, out.posterior.cov
+        if progress is not None:
+            progress(k + 1, T)
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))

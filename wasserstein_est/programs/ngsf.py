@@ -362,6 +362,11 @@ def ngsf_update(
         :class:`NGSFFallbackWarning` is issued; this function does not raise
         on solver failure and never returns NaN.
 
+        Cost: an NLP per call.  Profiled over 150 filter steps (M = 5, n = 2, scalar sensor): ~60 % of
+        the time is Ipopt inside CasADi's ``nlpsol`` call, the rest packing the parameters and the GSF
+        start; about 5 ms a step on one idle core (``benchmarks/bench_long_runs.py``), so 1e5 steps of
+        :func:`~wasserstein_est.run_filter` take minutes (its ``progress`` option reports them).
+
     Raises
     ------
     ValueError
