@@ -285,3 +285,34 @@ def test_progress_is_called_after_every_step_of_the_general_and_wdr_loops():
         np.testing.assert_array_equal(run.means, plain.means)  # watching changes nothing
     with pytest.raises(ValueError, match="progress must be a callable progress"):
         we.run_filter(mix, dyn, meas, ys, update="gsf", progress=10)
+
+
+@pytest.mark.parametrize("update_first", [False, True])
+def test_gsf_fast_loop_equals_the_general_loop(update_first):
+    """run_filter's mixture loop (covariance parts reused by their bytes) against the general loop (the
+    same update passed as a callable): the same numbers, bit for bit, with gaps, a far measurement (the
+    guarded update) and a 2-D sensor."""
+    import wasserstein_est as we
+    from wasserstein_est.updates.gsf import gsf_step
+
+    rng = np.random.default_rng(7)
+    M = 4
+    mix = we.GaussianMixture(rng.dirichlet(np.ones(M)), rng.standard_normal((M, 2)),
+                             np.repeat(np.eye(2)[None], M, 0) * rng.uniform(0.5, 2.0, M)[:, None, None])
+    dyn = we.LinearDynamics([[1.0, 0.1], [0.0, 1.0]], 0.01 * np.eye(2))
+    for meas, m in [(we.LinearMeasurement([[1.0, 0.0]], [[0.5]]), 1),
+                    (we.LinearMeasurement([[1.0, 0.0], [0.3, 1.0]], [[0.5, 0.1], [0.1, 0.4]]), 2)]:
+        ys = rng.standard_normal((120, m))
+        ys[[5, 6, 40]] = np.nan
+        ys[70] = 1e6  # 1e6 sigma from every component: the guarded update
+        fast = we.run_filter(mix, dyn, meas, ys, update="gsf", update_first=update_first)
+        general = we.run_filter(mix, dyn, meas, ys, update=lambda p, ms, y: gsf_step(p, ms, y),
+                                update_first=update_first)
+        np.testing.assert_array_equal(fast.means, general.means)
+        np.testing.assert_array_equal(fast.covs, general.covs)
+        np.testing.assert_array_equal(fast.log_likelihoods, general.log_likelihoods)
+        for a, b in zip(fast.posteriors, general.posteriors):
+            np.testing.assert_array_equal(a.weights, b.weights)
+        assert fast.results[5] is None and fast.results[70].posterior.n_components == M
+    with pytest.raises(ValueError, match=r"ys\[1\]"):
+        we.run_filter(mix, dyn, we.LinearMeasurement([[1.0, 0.0]], [[0.5]]), [[0.1], [0.1, 0.2]], update="gsf")

@@ -46,12 +46,12 @@ from ..types.ensemble import Ensemble
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import AngleWarning
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
-from ..updates.gsf import gsf_step
-from ..updates.kalman import (KalmanStep, fast_covariance_part, fast_mean_part, fast_y, check_linearization,
-                     diffuse_start, kalman_step, run_diffuse_head)
+from ..updates.gsf import gsf_result, gsf_step, update_from_part
+from ..updates.kalman import (KalmanStep, covariance_part_batch, fast_covariance_part, fast_mean_part, fast_y,
+                     check_linearization, diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
-from ..linalg import cholesky_or_raise
+from ..linalg import cholesky_or_raise, symmetric_part
 from .prediction import predict
 from ..updates.robust.update import kl_robust_update, wdr_update
 from ..updates.ensemble.enkf import enkf_update
@@ -509,6 +509,13 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
             and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
             and belief.dim == dynamics.dim_state == meas.dim_state and not opts):
         return _run_linear_wdr(belief, dynamics, meas, rows, update_first, progress, **update_kwargs)
+    if (head is None and upd is gsf_step and type(belief) is GaussianMixture and type(dynamics) is LinearDynamics
+            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
+            and belief.dim == dynamics.dim_state == meas.dim_state and not opts
+            and update_kwargs.get("covariance_form", "joseph") == "joseph"
+            and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
+        check_linearization(meas, update_kwargs.get("linearization", "unscented"))
+        return _run_linear_gsf(belief, dynamics, meas, rows, update_first, progress, **update_kwargs)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
@@ -628,6 +635,68 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
     ll_arr = freeze(np.array(lls, dtype=float))
     return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, float(np.sum(ll_arr)),
                      tuple(statuses), tuple(results))
+
+
+def _run_linear_gsf(belief: GaussianMixture, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+                    update_first: bool, progress=None, **update_kwargs) -> FilterRun:
+    """:func:`run_filter` for a mixture, constant linear dynamics and sensor and the GSF update (Joseph form).
+
+    The general loop's recursion, on arrays validated once: the prediction :math:`F x_i`,
+    :math:`F P_i F^T + Q` as :func:`~wasserstein_est.predict` computes it, and the update by
+    :func:`~wasserstein_est.updates.gsf.update_from_part`.  The covariance recursion of the components does
+    not depend on the data, so each distinct stack of posterior covariances' prediction and each distinct
+    stack of prior covariances' covariance part (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`)
+    is kept by its bytes (up to :data:`_REUSE_LIMIT` of each; the recursion reaches a floating-point fixed
+    point or short cycle) and reused: the numbers are those of recomputing, bit for bit.  A step the kernel
+    declines (a component out of its range, a measurement :data:`~wasserstein_est.updates.gsf.FAR_SIGMA`
+    standard deviations from every component) runs :func:`~wasserstein_est.gsf_step`, guarded, and a
+    prediction that is not finite runs :func:`~wasserstein_est.predict`, which raises.  Per-step records as
+    the general loop's.
+    """
+    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
+    T = len(rows)
+    priors, posts, lls, statuses, results = [None] * T, [None] * T, [0.0] * T, [None] * T, [None] * T
+    predicted: dict = {}  # posterior covs bytes -> predicted covs
+    parts: dict = {}  # prior covs bytes -> covariance part
+    b = belief
+    for k in range(T):
+        if not update_first or k > 0:
+            src = b
+            key = src.covs.tobytes()
+            covs = predicted.get(key)
+            if covs is None:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    covs = symmetric_part(F @ src.covs @ F.T + Q)
+                if len(predicted) < _REUSE_LIMIT:
+                    predicted[key] = covs
+            with np.errstate(over="ignore", invalid="ignore"):
+                means = src.means @ F.T
+            if not (np.isfinite(means).all() and np.isfinite(covs).all()):
+                predict(src, dynamics)  # raises the general loop's error
+            b = GaussianMixture._wrap(src.weights, means, covs)
+        prior = b
+        priors[k] = prior
+        if rows[k] is not None:
+            try:
+                y = fast_y(rows[k], meas)
+            except ValueError as exc:
+                raise ValueError(f"ys[{k}]: {exc}") from None
+            key = prior.covs.tobytes()
+            part = parts.get(key)
+            if part is None:
+                with np.errstate(all="ignore"):
+                    part = covariance_part_batch(prior.covs, C, R, meas.R_factor)
+                if len(parts) < _REUSE_LIMIT:
+                    parts[key] = part
+            batch = update_from_part(prior.means, part, C, y)
+            res = (gsf_step(prior, meas, y, **update_kwargs) if batch is None
+                   else gsf_result(prior.weights, batch, True, C, R))
+            b = res.posterior
+            lls[k], results[k] = res.log_likelihood, res
+        posts[k] = b
+        if progress is not None:
+            progress(k + 1, T)
+    return _filter_run(priors, posts, lls, statuses, results, rows)
 
 
 def _check_wdr_pd(Sigma: np.ndarray, k: int) -> None:

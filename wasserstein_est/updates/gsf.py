@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 from ..types.gaussian import Gaussian, GaussianMixture
 from .._validation import as_measurement_batch
-from .kalman import (CovarianceForm, LinearUpdateBatch, fast_y, check_linearization, fast_linear_update_batch,
-                     linear_update_batch, measurement_batch)
+from .kalman import (CovarianceForm, CovariancePartBatch, LinearUpdateBatch, fast_y, check_linearization,
+                     fast_linear_update_batch, linear_update_batch, mean_part_batch, measurement_batch)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import Linearization, NonlinearMeasurement, component_models, innovation_residual
 
@@ -137,14 +137,43 @@ def gsf_step(
         b = linear_update_batch(prior_mixture.means, prior_mixture.covs, C, R, yv,
                                 covariance_form=covariance_form, offsets=offsets,
                                 residual=innovation_residual(meas))
+    return gsf_result(prior_mixture.weights, b, fast, C, R)
+
+
+def gsf_result(prior_weights: np.ndarray, b: LinearUpdateBatch, checked: bool, C, R) -> GSFStep:
+    """The :class:`GSFStep` of the per-component update ``b``: Bayes' weights (eq. (lamu)) and the posterior.
+
+    ``checked``: ``b`` comes from the batched kernels, whose results are checked finite (else the posterior
+    is checked here).
+    """
     # weights from the log-likelihoods relative to the nearest component (see linear_update_batch):
     # a measurement 1e8 sigma away still gives the weights to ~1e-8, not to exp(+-1)
-    logw, lse = bayes_log_weights(prior_mixture.weights, b.relative_log_likelihoods)
+    logw, lse = bayes_log_weights(prior_weights, b.relative_log_likelihoods)
     w = np.exp(logw)
     w /= w.sum()  # exact normalization of the float weights; logw already normalized
-    # the kernels' results are checked finite; the guarded update's are checked here
-    post = GaussianMixture._wrap(w, b.means, b.covs) if fast else GaussianMixture._trusted(w, b.means, b.covs)
+    post = GaussianMixture._wrap(w, b.means, b.covs) if checked else GaussianMixture._trusted(w, b.means, b.covs)
     return GSFStep(post, b.gains, logw, lse + b.log_likelihood_offset, b, C, R)
+
+
+def update_from_part(means: np.ndarray, part: CovariancePartBatch, C: np.ndarray, y: np.ndarray
+                     ) -> LinearUpdateBatch | None:
+    r"""The batched linear update of components with ``means`` from their data-free ``part`` (Joseph form).
+
+    :func:`~wasserstein_est.updates.kalman.fast_linear_update_batch` with the covariance part given (a filter
+    loop reuses it: the covariance recursion does not depend on the data), with the same checks: None when
+    a component is outside the kernel's range, a result is not finite, or ``y`` is :data:`FAR_SIGMA` or
+    more standard deviations from every component (the caller then runs :func:`gsf_step`, guarded).
+    """
+    if not part.ok.all():
+        return None
+    with np.errstate(all="ignore"):
+        post_means, loglik, maha, nu = mean_part_batch(means, y, C, part)
+        maha_r = float(maha.min())
+        if not (maha_r < FAR_SIGMA**2 and np.isfinite(loglik.sum() + post_means.sum() + part.post_covs.sum())):
+            return None
+    gains = part.gains[:, :, None] if C.shape[0] == 1 else part.gains
+    return LinearUpdateBatch(gains, nu, part.S, loglik, post_means, part.post_covs, loglik + 0.5 * maha_r,
+                             -0.5 * maha_r)
 
 
 def gsf_update(
