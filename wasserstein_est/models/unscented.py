@@ -229,7 +229,7 @@ def unscented_transform(fn, mean: np.ndarray, cov: np.ndarray, *, alpha: float =
 
 def unscented_transform_stack(fn, means: np.ndarray, covs: np.ndarray, *, alpha: float = 1.0, beta: float = 2.0,
                               kappa: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    r""":func:`unscented_transform` of each component of a stack, with one call of ``fn`` on all sigma points.
+    r""":func:`~wasserstein_est.unscented_transform` of each component of a stack, with one call of ``fn`` on all sigma points.
 
     For means (M, n) and covariances (M, n, n) the :math:`M (2n + 1)` sigma points go to ``fn`` as one
     array (a mixture's prediction calls the dynamics once, not M times); per component

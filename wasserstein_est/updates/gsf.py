@@ -141,7 +141,7 @@ def gsf_step(
 
 
 def gsf_result(prior_weights: np.ndarray, b: LinearUpdateBatch, checked: bool, C, R) -> GSFStep:
-    """The :class:`GSFStep` of the per-component update ``b``: Bayes' weights (eq. (lamu)) and the posterior.
+    """The :class:`~wasserstein_est.GSFStep` of the per-component update ``b``: Bayes' weights (eq. (lamu)) and the posterior.
 
     ``checked``: ``b`` comes from the batched kernels, whose results are checked finite (else the posterior
     is checked here).
@@ -161,8 +161,8 @@ def update_from_part(means: np.ndarray, part: CovariancePartBatch, C: np.ndarray
 
     :func:`~wasserstein_est.updates.kalman.fast_linear_update_batch` with the covariance part given (a filter
     loop reuses it: the covariance recursion does not depend on the data), with the same checks: None when
-    a component is outside the kernel's range, a result is not finite, or ``y`` is :data:`FAR_SIGMA` or
-    more standard deviations from every component (the caller then runs :func:`gsf_step`, guarded).
+    a component is outside the kernel's range, a result is not finite, or ``y`` is :data:`~wasserstein_est.updates.gsf.FAR_SIGMA` or
+    more standard deviations from every component (the caller then runs :func:`~wasserstein_est.gsf_step`, guarded).
     """
     if not part.ok.all():
         return None

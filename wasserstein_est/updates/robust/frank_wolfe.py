@@ -87,11 +87,11 @@ Departures from the authors' ``Frank_Wolfe.m``
 - Large radii: Frank-Wolfe's rate degrades with the radius because the scaled ball
   :math:`\mathcal B_\rho / \rho^2` tends to the spectraplex :math:`\{X \succeq 0: \mathrm{tr}\,X \le 1\}`, whose
   flat faces leave the maximizer undetermined to leading order; the gain is decided by the
-  :math:`O(\rho)` terms.  From :data:`GAIN_SPACE_RADIUS` on (unit scale) the default solver minimizes the
-  oracle's value over the gain instead (:func:`gain_space_solve`, convex, O(1) in the coordinates
+  :math:`O(\rho)` terms.  From :data:`~wasserstein_est.updates.robust.frank_wolfe.GAIN_SPACE_RADIUS` on (unit scale) the default solver minimizes the
+  oracle's value over the gain instead (:func:`~wasserstein_est.updates.robust.frank_wolfe.gain_space_solve`, convex, O(1) in the coordinates
   :math:`G \rho / \sqrt{\mathrm{tr}\,\Sigma_{xx}}`) from the leading-order closed form
-  (:func:`asymptotic_gain`), with its own duality-gap certificate; a Frank-Wolfe run stopped by the stall rule
-  below that radius is finished the same way.  Beyond :data:`MAX_UNIT_RADIUS` the call raises ValueError.  (A
+  (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`), with its own duality-gap certificate; a Frank-Wolfe run stopped by the stall rule
+  below that radius is finished the same way.  Beyond :data:`~wasserstein_est.updates.robust.frank_wolfe.MAX_UNIT_RADIUS` the call raises ValueError.  (A
   relative gap of 1e-12 pins Frank-Wolfe's gain only to ~3e-7 rho relative at radius rho: at 1e3 its
   "optimal" gains were 1e-4 off; the gain-space root's are accurate to round-off.)
 - The secular equation's gaps :math:`\lambda_1 - \lambda_i` are taken from the squared singular values
@@ -131,15 +131,15 @@ STALL_START = 200
 STALL_WINDOW = 100
 #: The stall rule stops a problem only if even this many times its measured rate would not reach the tolerance.
 STALL_SLACK = 3.0
-#: From this radius on (at unit scale, :func:`unit_scale`) the default solver (``step="exact"``) works in
-#: gain space (:func:`gain_space_solve`) from the large-radius closed form (:func:`asymptotic_gain`): Frank-Wolfe
+#: From this radius on (at unit scale, :func:`~wasserstein_est.updates.robust.frank_wolfe.unit_scale`) the default solver (``step="exact"``) works in
+#: gain space (:func:`~wasserstein_est.updates.robust.frank_wolfe.gain_space_solve`) from the large-radius closed form (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`): Frank-Wolfe
 #: needs 250 steps at 10, ~1600 at 100 and stalls from 1e3 on, the gain-space root 10-100 oracle calls.
 GAIN_SPACE_RADIUS = 10.0
 #: The largest radius (at unit scale) solved.  The gain-space solve's gain matches the closed form's
 #: O(1/rho) expansion to round-off up to 1e14 (measured, d = 3 ... 10); but the gain changes the worst-case
 #: MSE (~rho^2) only by O(1), a relative 1/rho^2 = 1e-24 here, far below float64's resolution of it, so no
 #: certificate can tell gains apart; beyond, the call raises ValueError (the gain is then within 1e-12 of
-#: zero relative to the nominal one, and :func:`asymptotic_gain` is accurate to O(1 / rho)).
+#: zero relative to the nominal one, and :func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain` is accurate to O(1 / rho)).
 MAX_UNIT_RADIUS = 1e12
 #: The gain-space root is accepted when its gradient (in the O(1) coordinates H = G rho / sqrt(tr Sigma_xx))
 #: is below this, besides the duality-gap certificate.
@@ -579,7 +579,7 @@ def asymptotic_gain(Sigma: np.ndarray, n: int, rho: float) -> np.ndarray:
 
     a quadratic in :math:`H` minimized by :math:`H = \sqrt{q_0}\, \Sigma_{xx}^{-1} \Sigma_{xy}`; the minimax
     value is :math:`(\rho + \sqrt{q_0})^2 - \mathrm{tr}(\Sigma_{yx} \Sigma_{xx}^{-1} \Sigma_{xy}) + O(1/\rho)`
-    (:func:`asymptotic_value`).  The least-favorable covariance inflates x by about :math:`\rho/\sqrt{q_0}` and
+    (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_value`).  The least-favorable covariance inflates x by about :math:`\rho/\sqrt{q_0}` and
     decorrelates it from y: the robust estimate tends to the prior mean.  Relative error :math:`O(1/\rho)`
     (measured: 1.7 / rho to 11 / rho at unit scale, d = 3 ... 10, against the SDP and the gain-space solve).
 
@@ -600,7 +600,7 @@ def asymptotic_gain(Sigma: np.ndarray, n: int, rho: float) -> np.ndarray:
 
 
 def asymptotic_value(Sigma: np.ndarray, n: int, rho: float) -> float:
-    r"""The minimax MSE to :math:`O(1/\rho)`: :math:`(\rho + \sqrt{\mathrm{tr}\,\Sigma_{xx}})^2 - \mathrm{tr}(\Sigma_{yx} \Sigma_{xx}^{-1} \Sigma_{xy})` (see :func:`asymptotic_gain`)."""
+    r"""The minimax MSE to :math:`O(1/\rho)`: :math:`(\rho + \sqrt{\mathrm{tr}\,\Sigma_{xx}})^2 - \mathrm{tr}(\Sigma_{yx} \Sigma_{xx}^{-1} \Sigma_{xy})` (see :func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`)."""
     Sxx, Sxy = Sigma[:n, :n], Sigma[:n, n:]
     return (rho + math.sqrt(float(np.trace(Sxx)))) ** 2 - float(np.sum(Sxy * np.linalg.solve(Sxx, Sxy)))
 
@@ -610,10 +610,10 @@ def gain_space_solve(Sig: np.ndarray, n: int, rho: float, tol: float, G0: np.nda
 
     :math:`\varphi(G) = \max_{S \in \mathcal B_\rho} \langle D(G), S\rangle` is convex in :math:`G`, and by
     Danskin's theorem :math:`\nabla \varphi(G) = 2 (G L_{yy} - L_{xy})` with :math:`L = L(G)` the oracle's
-    answer (:func:`linear_oracle`): its root is the Nash equilibrium :math:`G = L_{xy} L_{yy}^{-1}`.  The
+    answer (:func:`~wasserstein_est.updates.robust.frank_wolfe.linear_oracle`): its root is the Nash equilibrium :math:`G = L_{xy} L_{yy}^{-1}`.  The
     root is found by MINPACK's hybrid method (:func:`scipy.optimize.root`, ``"hybr"``) in the coordinates
     :math:`H = G \rho / \sqrt{\mathrm{tr}\,\Sigma_{xx}}`, in which the problem is O(1) at every large radius
-    (:func:`asymptotic_gain`), from ``G0`` (default: the asymptotic gain).  The certificate is
+    (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`), from ``G0`` (default: the asymptotic gain).  The certificate is
 
     .. math:: \varphi(G) - f(L) = \mathrm{tr}\big((G - G_L) L_{yy} (G - G_L)^T\big) \;\ge\;
               \max\big(\varphi(G) - \varphi^\star,\; f^\star - f(L)\big), \qquad G_L = L_{xy} L_{yy}^{-1},
@@ -626,7 +626,7 @@ def gain_space_solve(Sig: np.ndarray, n: int, rho: float, tol: float, G0: np.nda
     S, G, objective, gap, evaluations, status
         ``S = L(G)``, the objective :math:`f(S)`, the certificate, the oracle calls, and ``"optimal"``
         when the certificate is at most ``tol * objective`` and the gradient (in ``H``) at most
-        :data:`GAIN_GRAD_TOL`, else ``"max_iter"``.
+        :data:`~wasserstein_est.updates.robust.frank_wolfe.GAIN_GRAD_TOL`, else ``"max_iter"``.
     """
     from scipy.optimize import root
 
@@ -657,7 +657,7 @@ def gain_space_solve(Sig: np.ndarray, n: int, rho: float, tol: float, G0: np.nda
 
 
 def check_unit_radius(rho_unit: float, s: float) -> None:
-    """ValueError when the radius at unit scale exceeds :data:`MAX_UNIT_RADIUS` (see there)."""
+    """ValueError when the radius at unit scale exceeds :data:`~wasserstein_est.updates.robust.frank_wolfe.MAX_UNIT_RADIUS` (see there)."""
     if rho_unit > MAX_UNIT_RADIUS:
         raise ValueError(
             f"rho = {rho_unit * math.sqrt(s):.3g} is {rho_unit:.3g} times the scale of Sigma (sqrt(tr Sigma / d) ~ "
