@@ -377,7 +377,7 @@ def solve_per_component(factors: np.ndarray, C: np.ndarray, solver: str = DEFAUL
     r"""The bound :math:`\min \sum_i J_i(G_i, H_i)` as M programs of one component each.
 
     The bound is separable: component :math:`i`'s term depends on :math:`(G_i, H_i)` alone, so its minimum is
-    the sum of the M minima of Theorem 1's program (:class:`~wasserstein_est.programs.linear_map.LinearMapW2Program` of shape ``(1, n, m)``, compiled
+    the sum of the M minima of Theorem 1's program (``LinearMapW2Program`` of shape ``(1, n, m)``, compiled
     once and re-solved with each component's parameters).  At M = 100, n = 50, m = 5 the joint program took
     ~30 s to compile and ~24 s to solve (Clarabel), the M solves ~0.2 s each and one compile of 0.3 s
     (``benchmarks/bench_gsf_bound_split.py``); the joint program is tested equal.
@@ -392,7 +392,7 @@ def solve_per_component(factors: np.ndarray, C: np.ndarray, solver: str = DEFAUL
     Returns
     -------
     dict
-        As the ``solve`` method of :class:`~wasserstein_est.programs.linear_map.LinearMapW2Program`, with the objectives, times and iterations summed over the
+        As the ``solve`` method of ``LinearMapW2Program``, with the objectives, times and iterations summed over the
         components and the gains stacked (M, ...); the status is "optimal" only when every component's is.
 
     Raises

@@ -611,7 +611,7 @@ def gain_space_solve(Sig: np.ndarray, n: int, rho: float, tol: float, G0: np.nda
     :math:`\varphi(G) = \max_{S \in \mathcal B_\rho} \langle D(G), S\rangle` is convex in :math:`G`, and by
     Danskin's theorem :math:`\nabla \varphi(G) = 2 (G L_{yy} - L_{xy})` with :math:`L = L(G)` the oracle's
     answer (:func:`~wasserstein_est.updates.robust.frank_wolfe.linear_oracle`): its root is the Nash equilibrium :math:`G = L_{xy} L_{yy}^{-1}`.  The
-    root is found by MINPACK's hybrid method (:func:`scipy.optimize.root`, ``"hybr"``) in the coordinates
+    root is found by MINPACK's hybrid method (``scipy.optimize.root``, ``"hybr"``) in the coordinates
     :math:`H = G \rho / \sqrt{\mathrm{tr}\,\Sigma_{xx}}`, in which the problem is O(1) at every large radius
     (:func:`~wasserstein_est.updates.robust.frank_wolfe.asymptotic_gain`), from ``G0`` (default: the asymptotic gain).  The certificate is
 
