@@ -420,7 +420,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     A Gaussian belief with :class:`~wasserstein_est.LinearDynamics`, :class:`~wasserstein_est.LinearMeasurement`
     (constant, or a schedule of them) and ``update="kalman"`` runs a fast loop on
     arrays validated once (equal to the general loop to round-off; any step
-    outside its benign range runs the general, guarded functions).
+    outside its benign range runs the general, guarded functions).  So does a
+    GaussianMixture with constant linear models and ``update="gsf"`` (Joseph
+    form): the component covariances' recursion is data-free and is reused
+    once it repeats (equal to the general loop bit for bit).
 
     Vague priors.  With the Kalman update, a Gaussian prior that is vague
     against the sensor (a whitened sensor row sees a variance 1e4 times its
@@ -437,12 +440,12 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     The update's ``log_likelihood`` must be a finite float or None: a NaN or
     inf from a user update is refused (ValueError naming the step).
 
-    Cost per step (2-D state, scalar sensor, one core; ``benchmarks/bench_long_runs.py``, where the
-    current numbers are): the Kalman fast path ~10-20 us; ``"gsf"`` (5 components), ``"kl_robust"``,
-    ``"wdr"`` and nonlinear dynamics (unscented prediction) some 100-400 us, i.e. 10-40 s per 1e5
-    steps; ``"ngsf"`` solves an NLP per step (Ipopt, ~60 % of its ~5 ms) and ``"w2map"`` fits a map on
-    joint samples per step (~10-30 ms): a 1e5-step run of either takes minutes to an hour, so pass
-    ``progress`` to watch it.
+    Cost per step (2-D state, scalar sensor, one core; ``benchmarks/bench_long_runs.py``, which prints the
+    current numbers), as multiples of the Kalman fast path's (~20-60 us, by load): ``"gsf"`` (5
+    components) ~2.3x, ``"wdr"`` ~3x, ``"kl_robust"`` ~5x, nonlinear dynamics (unscented prediction)
+    ~9x; ``"ngsf"`` ~70x (an NLP per step, ~60 % of it in Ipopt) and ``"w2map"`` ~300x (a map fitted on
+    joint samples per step).  So 1e5 steps take seconds to a minute for the first group and from
+    several minutes (nGSF) to about an hour (W2 map) for the last two: pass ``progress`` to watch them.
 
     Examples
     --------

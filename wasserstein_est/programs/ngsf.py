@@ -364,7 +364,7 @@ def ngsf_update(
 
         Cost: an NLP per call.  Profiled over 150 filter steps (M = 5, n = 2, scalar sensor): ~60 % of
         the time is Ipopt inside CasADi's ``nlpsol`` call, the rest packing the parameters and the GSF
-        start; about 5 ms a step on one idle core (``benchmarks/bench_long_runs.py``), so 1e5 steps of
+        start; ~70 times a Kalman step (1.5-4 ms by load; ``benchmarks/bench_long_runs.py``), so 1e5 steps of
         :func:`~wasserstein_est.run_filter` take minutes (its ``progress`` option reports them).
 
     Raises

@@ -805,7 +805,7 @@ def w2map_update(
     W2MapResult
         Cost: a map fitted per call (joint samples drawn, features, the cross-validated ridge fits).
         Profiled over 60 filter steps (n = 2, scalar sensor, defaults): the fit and its cross-validation
-        are ~75 % of the time; 10-30 ms a step (``benchmarks/bench_long_runs.py``), so 1e5 steps of
+        are ~75 % of the time; ~300 times a Kalman step (6-20 ms by load; ``benchmarks/bench_long_runs.py``), so 1e5 steps of
         :func:`~wasserstein_est.run_filter` take about an hour (its ``progress`` option reports them).
 
     Raises
