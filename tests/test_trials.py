@@ -330,3 +330,5 @@ def test_run_filter_takes_stacked_trials():
     np.testing.assert_allclose(run.means[2], we.run_filter(gt.trial(2), DYN, meas, ys[2]).means, atol=1e-12)
     with pytest.raises(ValueError, match="a GaussianTrials belief runs the batched path: update='kalman'"):
         we.run_filter(gt, DYN, meas, ys, update="gsf")
+    with pytest.raises(ValueError, match="no progress"):  # the batched path has no per-step callback
+        we.run_filter(gt, DYN, meas, ys, progress=lambda k, T: None)

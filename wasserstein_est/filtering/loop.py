@@ -463,9 +463,9 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     if isinstance(belief, (GaussianTrials, MixtureTrials)):
         wanted = "kalman" if isinstance(belief, GaussianTrials) else "gsf"
         if update != wanted or predict_method not in (None, "exact") or controls is not None or predict_options \
-                or update_kwargs:
+                or update_kwargs or progress is not None:
             raise ValueError(f"a {type(belief).__name__} belief runs the batched path: update={wanted!r}, linear "
-                             "dynamics and sensor, no controls, predict or update options")
+                             "dynamics and sensor, no controls, predict or update options, no progress")
         return run_filter_trials(belief, dynamics, meas, ys, update_first=update_first)
     if not isinstance(belief, (Gaussian, GaussianMixture, Ensemble)):
         raise ValueError(f"belief must be a Gaussian, a GaussianMixture or an Ensemble; got {type(belief).__name__}")
