@@ -394,3 +394,18 @@ def test_run_filter_at_a_large_radius_is_optimal_at_every_step():
     res = run.results[-1]
     S = res.extras["S"]
     assert np.all(np.isfinite(run.means)) and np.trace(S[:2, :2]) > 1e5
+
+
+@pytest.mark.parametrize("rho", [1.0, 1e3, 1e6])
+def test_ill_conditioned_sigma_converges_and_the_scalar_dual_agrees(rho):
+    """cond(Sigma) = 1e15 (the campaign's case): Frank-Wolfe stalled from rho = 1 on and the SDP is
+    'optimal_inaccurate' there; now every solve is certified, and the worst case of the returned gain by
+    the scalar dual (independent of the oracle) equals the objective."""
+    rng = np.random.default_rng(0)
+    d, n = 4, 2
+    Q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+    S = Q @ np.diag(np.logspace(0, -15, d)) @ Q.T
+    S = 0.5 * (S + S.T)
+    r = we.wdr_frank_wolfe(np.zeros(d), S, n, rho)
+    assert r.status == "optimal" and r.relative_gap <= 1e-12
+    assert scalar_dual(r.G, S, n, rho) == pytest.approx(r.objective, rel=1e-9)
