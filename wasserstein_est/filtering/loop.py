@@ -46,12 +46,12 @@ from ..types.ensemble import Ensemble
 from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import AngleWarning
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
-from ..updates.gsf import gsf_step
-from ..updates.kalman import (KalmanStep, fast_covariance_part, fast_mean_part, fast_y, check_linearization,
-                     diffuse_start, kalman_step, run_diffuse_head)
+from ..updates.gsf import gsf_result, gsf_step, update_from_part
+from ..updates.kalman import (KalmanStep, covariance_part_batch, fast_covariance_part, fast_mean_part, fast_y,
+                     check_linearization, diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
-from ..linalg import cholesky_or_raise
+from ..linalg import cholesky_or_raise, symmetric_part
 from .prediction import predict
 from ..updates.robust.update import kl_robust_update, wdr_update
 from ..updates.ensemble.enkf import enkf_update
@@ -339,7 +339,7 @@ def _predict_options(method, options: dict | None) -> dict:
 
 def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: str | None = None,
                update_first: bool = False, controls=None, predict_options: dict | None = None,
-               **update_kwargs) -> FilterRun:
+               progress: Callable[[int, int], None] | None = None, **update_kwargs) -> FilterRun:
     r"""Run predict/update over the measurements ``ys``.
 
     .. math::
@@ -390,6 +390,11 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         Further options of :func:`~wasserstein_est.predict` (``unscented_params``; for Monte Carlo
         ``n_samples``, ``n_components``, ``rng``, EM options).  ``rng`` is
         turned into one Generator for the whole run.
+    progress : callable, optional
+        ``progress(k, T)``, called after each step k = 1, ..., T of the general loop (every update
+        but the Kalman fast path, which runs at ~10-40 us a step and does not call it): a way to watch a
+        long run of a costly update (see Notes), e.g. ``progress=lambda k, T: k % 1000 or print(k, T)``.
+        What it returns is ignored; an exception it raises stops the run.
     **update_kwargs
         Passed to every update call (e.g. ``linearization="first-order"``,
         ``covariance_form``, ``trust_region``; ``rho=`` for ``"wdr"``, ``c=``
@@ -415,7 +420,10 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     A Gaussian belief with :class:`~wasserstein_est.LinearDynamics`, :class:`~wasserstein_est.LinearMeasurement`
     (constant, or a schedule of them) and ``update="kalman"`` runs a fast loop on
     arrays validated once (equal to the general loop to round-off; any step
-    outside its benign range runs the general, guarded functions).
+    outside its benign range runs the general, guarded functions).  So does a
+    GaussianMixture with constant linear models and ``update="gsf"`` (Joseph
+    form): the component covariances' recursion is data-free and is reused
+    once it repeats (equal to the general loop bit for bit).
 
     Vague priors.  With the Kalman update, a Gaussian prior that is vague
     against the sensor (a whitened sensor row sees a variance 1e4 times its
@@ -431,6 +439,13 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
 
     The update's ``log_likelihood`` must be a finite float or None: a NaN or
     inf from a user update is refused (ValueError naming the step).
+
+    Cost per step (2-D state, scalar sensor, one core; ``benchmarks/bench_long_runs.py``, which prints the
+    current numbers), as multiples of the Kalman fast path's (~20-60 us, by load): ``"gsf"`` (5
+    components) ~2.3x, ``"wdr"`` ~3x, ``"kl_robust"`` ~5x, nonlinear dynamics (unscented prediction)
+    ~9x; ``"ngsf"`` ~70x (an NLP per step, ~60 % of it in Ipopt) and ``"w2map"`` ~300x (a map fitted on
+    joint samples per step).  So 1e5 steps take seconds to a minute for the first group and from
+    several minutes (nGSF) to about an hour (W2 map) for the last two: pass ``progress`` to watch them.
 
     Examples
     --------
@@ -448,14 +463,16 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     if isinstance(belief, (GaussianTrials, MixtureTrials)):
         wanted = "kalman" if isinstance(belief, GaussianTrials) else "gsf"
         if update != wanted or predict_method not in (None, "exact") or controls is not None or predict_options \
-                or update_kwargs:
+                or update_kwargs or progress is not None:
             raise ValueError(f"a {type(belief).__name__} belief runs the batched path: update={wanted!r}, linear "
-                             "dynamics and sensor, no controls, predict or update options")
+                             "dynamics and sensor, no controls, predict or update options, no progress")
         return run_filter_trials(belief, dynamics, meas, ys, update_first=update_first)
     if not isinstance(belief, (Gaussian, GaussianMixture, Ensemble)):
         raise ValueError(f"belief must be a Gaussian, a GaussianMixture or an Ensemble; got {type(belief).__name__}")
     if not isinstance(update_first, bool):
         raise ValueError(f"update_first must be True or False; got {update_first!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be a callable progress(k, T) or None; got {type(progress).__name__}")
     upd = resolve_update(update)
     check_update_kwargs(update, upd, update_kwargs)
     rows = _rows(ys, "ys")
@@ -494,7 +511,14 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
     if (head is None and upd is wdr_update and type(belief) is Gaussian and type(dynamics) is LinearDynamics
             and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
             and belief.dim == dynamics.dim_state == meas.dim_state and not opts):
-        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, **update_kwargs)
+        return _run_linear_wdr(belief, dynamics, meas, rows, update_first, progress, **update_kwargs)
+    if (head is None and upd is gsf_step and type(belief) is GaussianMixture and type(dynamics) is LinearDynamics
+            and type(meas) is LinearMeasurement and controls is None and predict_method in (None, "exact")
+            and belief.dim == dynamics.dim_state == meas.dim_state and not opts
+            and update_kwargs.get("covariance_form", "joseph") == "joseph"
+            and set(update_kwargs) <= {"covariance_form", "linearization", "unscented_params"}):
+        check_linearization(meas, update_kwargs.get("linearization", "unscented"))
+        return _run_linear_gsf(belief, dynamics, meas, rows, update_first, progress, **update_kwargs)
 
     def step_predict(b, k):
         return predict(b, dyn_at(k), method=predict_method, u=us[k], **opts)
@@ -526,6 +550,8 @@ def run_filter(belief, dynamics, meas, ys, *, update="kalman", predict_method: s
         statuses.append(status)
         results.append(res)
         belief = step_predict(post, k) if update_first and k < T - 1 else post
+        if progress is not None:
+            progress(k + 1, T)
     return _filter_run(priors, posts, lls, statuses, results, rows)
 
 
@@ -552,7 +578,7 @@ def _check_kalman_options(covariance_form: str = "joseph", linearization: str = 
 
 
 def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
-                    update_first: bool, *, rho, method: str = "frank-wolfe", warm_start=None,
+                    update_first: bool, progress=None, *, rho, method: str = "frank-wolfe", warm_start=None,
                     unconverged: str = "sdp", **options) -> FilterRun:
     """:func:`run_filter` for a Gaussian, constant linear dynamics and sensor and the Wasserstein update.
 
@@ -587,6 +613,8 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
         priors[k] = prior
         if rows[k] is None:
             posts[k] = prior
+            if progress is not None:
+                progress(k + 1, T)
             continue
         try:
             y = meas.check_y(rows[k])
@@ -602,12 +630,76 @@ def _run_linear_wdr(belief: Gaussian, dynamics: LinearDynamics, meas: LinearMeas
         G = out.gain
         posts[k], lls[k], statuses[k], results[k] = out.posterior, out.log_likelihood, out.status, out
         x, P = out.posterior.mean, out.posterior.cov
+        if progress is not None:
+            progress(k + 1, T)
     means = freeze(np.stack([p.mean for p in posts]))
     covs = freeze(np.stack([p.cov for p in posts]))
     measured = freeze(np.array([r is not None for r in rows]))
     ll_arr = freeze(np.array(lls, dtype=float))
     return FilterRun(tuple(posts), tuple(priors), means, covs, measured, ll_arr, float(np.sum(ll_arr)),
                      tuple(statuses), tuple(results))
+
+
+def _run_linear_gsf(belief: GaussianMixture, dynamics: LinearDynamics, meas: LinearMeasurement, rows: list,
+                    update_first: bool, progress=None, **update_kwargs) -> FilterRun:
+    """:func:`run_filter` for a mixture, constant linear dynamics and sensor and the GSF update (Joseph form).
+
+    The general loop's recursion, on arrays validated once: the prediction :math:`F x_i`,
+    :math:`F P_i F^T + Q` as :func:`~wasserstein_est.predict` computes it, and the update by
+    :func:`~wasserstein_est.updates.gsf.update_from_part`.  The covariance recursion of the components does
+    not depend on the data, so each distinct stack of posterior covariances' prediction and each distinct
+    stack of prior covariances' covariance part (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`)
+    is kept by its bytes (up to :data:`_REUSE_LIMIT` of each; the recursion reaches a floating-point fixed
+    point or short cycle) and reused: the numbers are those of recomputing, bit for bit.  A step the kernel
+    declines (a component out of its range, a measurement :data:`~wasserstein_est.updates.gsf.FAR_SIGMA`
+    standard deviations from every component) runs :func:`~wasserstein_est.gsf_step`, guarded, and a
+    prediction that is not finite runs :func:`~wasserstein_est.predict`, which raises.  Per-step records as
+    the general loop's.
+    """
+    F, Q, C, R = dynamics.F, dynamics.Q, meas.C, meas.R
+    T = len(rows)
+    priors, posts, lls, statuses, results = [None] * T, [None] * T, [0.0] * T, [None] * T, [None] * T
+    predicted: dict = {}  # posterior covs bytes -> predicted covs
+    parts: dict = {}  # prior covs bytes -> covariance part
+    b = belief
+    for k in range(T):
+        if not update_first or k > 0:
+            src = b
+            key = src.covs.tobytes()
+            covs = predicted.get(key)
+            if covs is None:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    covs = symmetric_part(F @ src.covs @ F.T + Q)
+                if len(predicted) < _REUSE_LIMIT:
+                    predicted[key] = covs
+            with np.errstate(over="ignore", invalid="ignore"):
+                means = src.means @ F.T
+            if not (np.isfinite(means).all() and np.isfinite(covs).all()):
+                predict(src, dynamics)  # raises the general loop's error
+            b = GaussianMixture._wrap(src.weights, means, covs)
+        prior = b
+        priors[k] = prior
+        if rows[k] is not None:
+            try:
+                y = fast_y(rows[k], meas)
+            except ValueError as exc:
+                raise ValueError(f"ys[{k}]: {exc}") from None
+            key = prior.covs.tobytes()
+            part = parts.get(key)
+            if part is None:
+                with np.errstate(all="ignore"):
+                    part = covariance_part_batch(prior.covs, C, R, meas.R_factor)
+                if len(parts) < _REUSE_LIMIT:
+                    parts[key] = part
+            batch = update_from_part(prior.means, part, C, y)
+            res = (gsf_step(prior, meas, y, **update_kwargs) if batch is None
+                   else gsf_result(prior.weights, batch, True, C, R))
+            b = res.posterior
+            lls[k], results[k] = res.log_likelihood, res
+        posts[k] = b
+        if progress is not None:
+            progress(k + 1, T)
+    return _filter_run(priors, posts, lls, statuses, results, rows)
 
 
 def _check_wdr_pd(Sigma: np.ndarray, k: int) -> None:
