@@ -91,8 +91,9 @@ def support(w: np.ndarray, mass: float = NEGLIGIBLE_MASS) -> np.ndarray:
 def exact_coupling(w: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, str]:
     r"""The LP's optimal coupling by POT's network simplex; status "ok" or POT's warning.
 
-    The rows of members whose weights sum to at most :data:`~wasserstein_est.updates.ensemble.etpf.NEGLIGIBLE_MASS` in all are
-    left out (their mass renormalized onto the others): the LP shrinks from
+    The rows of members whose weights sum to at most
+    :data:`~wasserstein_est.updates.ensemble.etpf.NEGLIGIBLE_MASS` in all are left out
+    (their mass renormalized onto the others): the LP shrinks from
     :math:`N \times N` to :math:`K \times N`, :math:`K` the members that carry weight,
     and the analysis moves by at most that mass times the ensemble's diameter, round-off.
     At L63 weights this is 10-30x faster at N = 500-1000 (``benchmarks/bench_etpf.py``).
