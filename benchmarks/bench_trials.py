@@ -12,6 +12,10 @@ trials and computed once per step), from B distinct priors (computed B times), a
 with 20 % of the rows missing at random (a missing row splits the trials into groups that share
 their covariances; after ~10 steps nearly every trial is its own group).  FilterPy's loop calls
 ``update(None)`` on a missing row.
+
+Gaussian trials run by the compiled lockstep kernel when Numba is installed
+(:mod:`wasserstein_est.filtering._trials_numba`); the column "NumPy recursion" times the same call with the
+compiled kernel switched off (``COMPILED_MIN_STEPS`` raised above B T), interleaved in the same rounds.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine_line, print_table  # noqa: E402
 
 import wasserstein_est as we  # noqa: E402
+from wasserstein_est.filtering import trials as trials_module  # noqa: E402
 
 
 def _seconds(fn) -> float:
@@ -35,6 +40,19 @@ def _seconds(fn) -> float:
     t0 = time.perf_counter()
     fn()
     return time.perf_counter() - t0
+
+
+def _numpy_recursion(fn):
+    """fn with the compiled Kalman kernel of run_filter_trials switched off (the NumPy recursion)."""
+    def run():
+        saved = trials_module.COMPILED_MIN_STEPS
+        trials_module.COMPILED_MIN_STEPS = float("inf")
+        try:
+            fn()
+        finally:
+            trials_module.COMPILED_MIN_STEPS = saved
+
+    return run
 
 
 def _models(n: int):
@@ -106,23 +124,28 @@ def main() -> None:
 
     cases[(2, f"GSF M={M}, one prior")] = (lambda: we.run_filter_trials(mt, dyn, meas, ys), gsf_loop, 2, 1, 0.0,
                                           ">= 30x (loop: predict + gsf_update)")
-    per = {name: ([], []) for name in cases}
+    per = {name: ([], [], []) for name in cases}
     with threadpool_limits(1):
+        for name, (batched, *_rest) in cases.items():
+            batched()  # the compiled kernel's first call (loaded from Numba's cache, or compiled) is not timed
         for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
             for name, (batched, loop, *_rest) in cases.items():
                 per[name][0].append(_seconds(batched) / (B * T))
                 per[name][1].append(_seconds(loop) / (sub * T))
+                if "GSF" not in name[1]:
+                    per[name][2].append(_seconds(_numpy_recursion(batched)) / (B * T))
     load = os.getloadavg()
     print(f"machine: {machine_line()}; BLAS 1 thread; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(f"B = {B} trials, T = {T} steps; loops over {sub} trials")
     rows = []
     for (n, label), (_, _, n_, m, share, target) in cases.items():
-        a, b = (np.array(v) for v in per[(n, label)])
+        a, b, c = (np.array(v) for v in per[(n, label)])
+        numpy_cols = [f"{np.median(c) * 1e6:.2f}", f"{np.median(b / c):.0f}x"] if len(c) else ["", ""]
         rows.append([label, n_, m, f"{share:.0%}", f"{np.median(a) * 1e6:.2f}", f"{np.median(b) * 1e6:.1f}",
-                     f"{np.median(b / a):.0f}x", target])
+                     f"{np.median(b / a):.0f}x", *numpy_cols, target])
     print_table(["filter (Kalman: run_filter_trials vs FilterPy predict + update)", "n", "sensor dim m",
                  "missing rows", "batched (us / trial-step)", "per-trial loop (us / trial-step)", "speed-up",
-                 "target"], rows)
+                 "NumPy recursion (us / trial-step)", "its speed-up", "target"], rows)
 
 
 if __name__ == "__main__":

@@ -330,3 +330,69 @@ def test_run_filter_takes_stacked_trials():
     np.testing.assert_allclose(run.means[2], we.run_filter(gt.trial(2), DYN, meas, ys[2]).means, atol=1e-12)
     with pytest.raises(ValueError, match="a GaussianTrials belief runs the batched path: update='kalman'"):
         we.run_filter(gt, DYN, meas, ys, update="gsf")
+
+
+def _cv(n):
+    """A constant-velocity model of n/2 positions and velocities (unit step)."""
+    h = n // 2
+    I, Z = np.eye(h), np.zeros((h, h))
+    return we.LinearDynamics(np.block([[I, I], [Z, I]]), 0.01 * np.block([[I / 3, I / 2], [I / 2, I]]))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("update_first", [False, True])
+def test_compiled_kalman_trials_equal_the_numpy_recursion(m, update_first, monkeypatch):
+    """The compiled lockstep kernel (Numba) against the NumPy recursion and per-trial run_filter, to round-off."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    assert trials.compiled_kalman_run() is not None
+    rng = np.random.default_rng(40 + m)
+    n, B, T = 4, 40, 60
+    assert B * T >= trials.COMPILED_MIN_STEPS  # the compiled kernel runs
+    dyn = _cv(n)
+    meas = we.LinearMeasurement(np.eye(m, n) + 0.1 * rng.standard_normal((m, n)), 0.3 * np.eye(m) + 0.05)
+    gt = _gaussians(rng, B, n)
+    ys = rng.standard_normal((B, T, m))
+    ys[rng.random((B, T)) < 0.2] = np.nan  # 20 % of the rows missing
+    ys[:, 7] = np.nan
+    run = we.run_filter_trials(gt, dyn, meas, ys, update_first=update_first)
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", float("inf"))
+    ref = we.run_filter_trials(gt, dyn, meas, ys, update_first=update_first)
+    # round-off: the compiled sums run in another order than BLAS's (a few ulps per step, relative)
+    np.testing.assert_allclose(run.means, ref.means, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(run.covs, ref.covs, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(run.log_likelihoods, ref.log_likelihoods, rtol=1e-12, atol=1e-11)
+    np.testing.assert_array_equal(run.measured, ref.measured)
+    np.testing.assert_array_equal(run.covs, np.swapaxes(run.covs, -1, -2))  # exactly symmetric, as the NumPy path
+    for b in (0, 17):
+        one = we.run_filter(gt.trial(b), dyn, meas, ys[b], update_first=update_first)
+        np.testing.assert_allclose(run.means[b], one.means, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(run.covs[b], one.covs, rtol=1e-12, atol=1e-12)
+        assert run.log_likelihood[b] == pytest.approx(one.log_likelihood, rel=1e-12, abs=1e-10)
+
+
+def test_compiled_kalman_trials_hand_a_trial_outside_their_range_to_the_numpy_recursion():
+    """A singular prior (its Cholesky factor fails) leaves the compiled kernel; the run then equals the per-trial
+    filter, whose guards take the eigendecomposition factor."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    rng = np.random.default_rng(50)
+    n, B, T = 2, 50, 50
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    gt = _gaussians(rng, B, n)
+    covs = gt.covs.copy()
+    covs[3] = [[1.0, 1.0], [1.0, 1.0]]  # singular: the eigendecomposition factor of the guarded path
+    means = gt.means.copy()
+    gt2 = we.GaussianTrials(means, covs)
+    ys = rng.standard_normal((B, T, 1))
+    kernel = trials.compiled_kalman_run()
+    ok = kernel(np.array(means.T, order="C"), np.array(covs.transpose(1, 2, 0), order="C"), DYN.F.copy(), DYN.Q.copy(),
+                meas.C.copy(), meas.R.copy(), meas.R_factor.copy(), np.ascontiguousarray(ys.transpose(1, 2, 0)),
+                np.ones((T, B), dtype=bool), True, *we.updates.kalman.FAST_RANGE, np.empty((T, n, B)),
+                np.empty((T, n, n, B)), np.empty((T, B)))
+    assert not ok[3] and ok.sum() == B - 1  # update first: the singular prior's factor fails at step 0
+    run = we.run_filter_trials(gt2, DYN, meas, ys, update_first=True)
+    for b in (3, 10):
+        one = we.run_filter(gt2.trial(b), DYN, meas, ys[b], update_first=True)
+        np.testing.assert_allclose(run.means[b], one.means, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(run.covs[b], one.covs, rtol=0, atol=1e-12)

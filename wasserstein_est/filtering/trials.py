@@ -40,6 +40,8 @@ closed-form factors and solves, entries-first, for long stacks of small matrices
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +51,8 @@ from .._validation import check_array, check_covariance, check_weights, freeze
 from ..types.gaussian import Gaussian, GaussianMixture, Frozen
 from ..models.dynamics import LinearDynamics
 from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from ..updates.kalman import (DIFFUSE_RATIO, CovariancePartBatch, covariance_part_batch, kalman_step, mean_part_batch, run_diffuse_head, stack_right)
+from ..updates.kalman import (DIFFUSE_RATIO, FAST_RANGE, CovariancePartBatch, covariance_part_batch, kalman_step,
+                              mean_part_batch, run_diffuse_head, stack_right)
 from ..linalg import symmetric_part
 from ..models.measurement import LinearMeasurement
 from .prediction import predict
@@ -651,6 +654,10 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         if diffuse.any():
             return _run_diffuse_trials(belief, dynamics, meas, Yall, diffuse, update_first)
     n = belief.dim
+    if not mix:
+        compiled = _compiled_kalman_trials(belief, dynamics, meas, Yall, rows, update_first)
+        if compiled is not None:
+            return compiled
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
     if mix:
@@ -680,6 +687,57 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
 
 
+#: :func:`run_filter_trials` runs Gaussian trials by the compiled kernel (:func:`compiled_kalman_run`) from
+#: this many trial-steps on (below, Numba's import and the first call's cost are not worth it).
+COMPILED_MIN_STEPS = 2000
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_kalman_run():
+    """The Numba-compiled Kalman recursion over trials (:func:`._trials_numba.kalman_trials_run`), or None.
+
+    None without Numba or with ``WASSERSTEIN_EST_NUMBA=0`` in the environment (as the robust filter's
+    compiled backend, :func:`~wasserstein_est.updates.robust.frank_wolfe.compiled_kernel`).  Imported on
+    first use, so that ``import wasserstein_est`` does not load Numba.
+    """
+    if os.environ.get("WASSERSTEIN_EST_NUMBA", "1") == "0":
+        return None
+    try:
+        from ._trials_numba import kalman_trials_run
+    except ImportError:
+        return None
+    return kalman_trials_run
+
+
+def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, rows: list,
+                            update_first: bool) -> TrialsRun | None:
+    """:func:`run_filter_trials` for Gaussian trials by the compiled kernel, or None (the NumPy recursion then runs).
+
+    None without the kernel, for fewer than :data:`COMPILED_MIN_STEPS` trial-steps, or when a trial leaves the
+    kernel's range (its guards are the NumPy kernel's; the NumPy recursion then recomputes the run and raises
+    or repairs as documented).  The numbers equal the NumPy recursion's to round-off (the sums run in another
+    order).
+    """
+    B, T, m = Yall.shape
+    run = compiled_kalman_run() if B * T >= COMPILED_MIN_STEPS else None
+    if run is None:
+        return None
+    n = belief.dim
+    measured = np.stack([r[1] for r in rows])  # (T, B)
+    Yt = np.ascontiguousarray(np.stack([r[0] for r in rows]).transpose(0, 2, 1))  # (T, m, B), zeros where unmeasured
+    means, covs, lls = np.empty((T, n, B)), np.empty((T, n, n, B)), np.empty((T, B))
+    F, Q, C, R, LR = (np.array(a, dtype=float) for a in (dynamics.F, dynamics.Q, meas.C, meas.R, meas.R_factor))
+    with np.errstate(all="ignore"):
+        ok = run(np.array(belief.means.T, order="C"), np.array(belief.covs.transpose(1, 2, 0), order="C"),
+                 F, Q, C, R, LR, Yt, measured, update_first, FAST_RANGE[0], FAST_RANGE[1], means, covs, lls)
+    if not ok.all():
+        return None
+    means = np.ascontiguousarray(means.transpose(2, 0, 1))
+    covs = np.ascontiguousarray(covs.transpose(3, 0, 1, 2))
+    lls, measured = np.ascontiguousarray(lls.T), np.ascontiguousarray(measured.T)
+    return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured))
+
+
 def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarray:
     """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.updates.kalman.diffuse_start`, batched)."""
     try:
@@ -706,6 +764,10 @@ def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray
     """
     B, T = Yall.shape[:2]
     n = belief.dim
+    if not mix:
+        compiled = _compiled_kalman_trials(belief, dynamics, meas, Yall, rows, update_first)
+        if compiled is not None:
+            return compiled
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
     measured[:] = ~np.isnan(Yall).all(axis=2)

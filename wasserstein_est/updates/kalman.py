@@ -225,7 +225,7 @@ def linear_update_batch(
 #: the power-of-two scaling is exact, so the unscaled arithmetic gives the same numbers), S, P and R
 #: positive definite (Cholesky succeeds), and every result finite.  Anything else goes through
 #: :func:`~wasserstein_est.updates.kalman.linear_update_batch`, which raises its documented errors or returns the guarded result.
-_FAST_RANGE = (1e-140, 1e140)
+FAST_RANGE = (1e-140, 1e140)
 
 
 def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: str = "joseph"):
@@ -281,7 +281,7 @@ def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _Cov
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
-    if not _FAST_RANGE[0] < abs(S).max() < _FAST_RANGE[1]:  # also False for NaN
+    if not FAST_RANGE[0] < abs(S).max() < FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
@@ -313,7 +313,7 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
     S += R
     diag = S.diagonal().tolist()
     # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
-    if not _FAST_RANGE[0] < max(diag) < _FAST_RANGE[1]:  # also False for NaN
+    if not FAST_RANGE[0] < max(diag) < FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
@@ -344,7 +344,7 @@ def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
     """The Joseph-form covariance part for a scalar sensor y = c^T x + n, n ~ N(0, r): S is a number."""
     Pc = cov @ c  # P c = (c^T P)^T, P symmetric
     s = float(Pc @ c) + r  # Python floats from here: cheaper than NumPy scalars
-    if not _FAST_RANGE[0] < s < _FAST_RANGE[1]:  # not positive definite, not finite, or needs scaling
+    if not FAST_RANGE[0] < s < FAST_RANGE[1]:  # not positive definite, not finite, or needs scaling
         return None
     k = Pc / s  # the gain, (n,)
     LP, info = dpotrf(cov, lower=1, clean=1)
@@ -1129,9 +1129,9 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
     L, ok = stack_cholesky(S)
     # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
     diag = np.diagonal(S, axis1=-2, axis2=-1)
-    if K and not (_FAST_RANGE[0] < diag.min() and diag.max() < _FAST_RANGE[1]):  # one test where all are benign
+    if K and not (FAST_RANGE[0] < diag.min() and diag.max() < FAST_RANGE[1]):  # one test where all are benign
         smax = diag.max(axis=-1)
-        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+        ok &= (smax > FAST_RANGE[0]) & (smax < FAST_RANGE[1])  # also False for NaN
     if not ok.all():
         S = np.where(ok[:, None, None], S, np.eye(m))
         L = np.where(ok[:, None, None], L, np.eye(m))
@@ -1157,9 +1157,9 @@ def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
     diag = np.diagonal(Lt).T  # (m, K)
     ok = (diag > 0.0).all(axis=0)
     sdiag = np.diagonal(St).T  # the range that needs no rescaling: max |S_ij| = max_i S_ii for PD S
-    if not (_FAST_RANGE[0] < sdiag.min() and sdiag.max() < _FAST_RANGE[1]):
+    if not (FAST_RANGE[0] < sdiag.min() and sdiag.max() < FAST_RANGE[1]):
         smax = sdiag.max(axis=0)
-        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+        ok &= (smax > FAST_RANGE[0]) & (smax < FAST_RANGE[1])  # also False for NaN
     if not ok.all():
         St[:, :, ~ok] = Lt[:, :, ~ok] = np.eye(m)[:, :, None]
         diag = np.diagonal(Lt).T
@@ -1219,7 +1219,7 @@ def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
     K, n = covs.shape[:2]
     CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
     s = CP @ c + r  # S_k
-    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
+    ok = (s > FAST_RANGE[0]) & (s < FAST_RANGE[1])  # positive definite and needs no rescaling
     s = np.where(ok, s, 1.0)
     gains = CP / s[:, None]  # (K, n)
     # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)
