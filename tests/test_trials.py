@@ -348,7 +348,7 @@ def test_compiled_kalman_trials_equal_the_numpy_recursion(m, update_first, monke
     assert trials.compiled_kalman_run() is not None
     rng = np.random.default_rng(40 + m)
     n, B, T = 4, 40, 60
-    assert B * T >= trials.COMPILED_MIN_STEPS  # the compiled kernel runs
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", B * T)  # the compiled kernel runs
     dyn = _cv(n)
     meas = we.LinearMeasurement(np.eye(m, n) + 0.1 * rng.standard_normal((m, n)), 0.3 * np.eye(m) + 0.05)
     gt = _gaussians(rng, B, n)
@@ -371,13 +371,14 @@ def test_compiled_kalman_trials_equal_the_numpy_recursion(m, update_first, monke
         assert run.log_likelihood[b] == pytest.approx(one.log_likelihood, rel=1e-12, abs=1e-10)
 
 
-def test_compiled_kalman_trials_hand_a_trial_outside_their_range_to_the_numpy_recursion():
+def test_compiled_kalman_trials_hand_a_trial_outside_their_range_to_the_numpy_recursion(monkeypatch):
     """A singular prior (its Cholesky factor fails) leaves the compiled kernel; the run then equals the per-trial
     filter, whose guards take the eigendecomposition factor."""
     pytest.importorskip("numba")
     from wasserstein_est.filtering import trials
     rng = np.random.default_rng(50)
     n, B, T = 2, 50, 50
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", B * T)
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
     gt = _gaussians(rng, B, n)
     covs = gt.covs.copy()
@@ -389,10 +390,74 @@ def test_compiled_kalman_trials_hand_a_trial_outside_their_range_to_the_numpy_re
     ok = kernel(np.array(means.T, order="C"), np.array(covs.transpose(1, 2, 0), order="C"), DYN.F.copy(), DYN.Q.copy(),
                 meas.C.copy(), meas.R.copy(), meas.R_factor.copy(), np.ascontiguousarray(ys.transpose(1, 2, 0)),
                 np.ones((T, B), dtype=bool), True, *we.updates.kalman.FAST_RANGE, np.empty((T, n, B)),
-                np.empty((T, n, n, B)), np.empty((T, B)))
+                np.empty((T, n, n, B)), np.empty((T, B)), False, *trials._no_records(n, 1))
     assert not ok[3] and ok.sum() == B - 1  # update first: the singular prior's factor fails at step 0
     run = we.run_filter_trials(gt2, DYN, meas, ys, update_first=True)
     for b in (3, 10):
         one = we.run_filter(gt2.trial(b), DYN, meas, ys[b], update_first=True)
         np.testing.assert_allclose(run.means[b], one.means, rtol=0, atol=1e-11)
         np.testing.assert_allclose(run.covs[b], one.covs, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n, m", [(2, 1), (4, 2)])  # observable models: the covariances stay O(1)
+@pytest.mark.parametrize("update_first", [False, True])
+def test_run_filter_by_the_compiled_kernel_equals_the_numpy_loop(n, m, update_first, monkeypatch):
+    """run_filter's compiled path (one trial of the lockstep kernel, Numba) against its NumPy loop: every
+    recorded number to round-off, unmeasured steps' posteriors are their priors, and a bad row names ys[k]."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import loop, trials
+    assert trials.compiled_kalman_run() is not None  # loaded: runs of COMPILED_MIN_RUN steps or more use it
+    rng = np.random.default_rng(60 + m)
+    T = 300
+    dyn = _cv(n)
+    meas = we.LinearMeasurement(np.eye(m, n) + 0.1 * rng.standard_normal((m, n)), 0.3 * np.eye(m) + 0.05)
+    prior = we.Gaussian(rng.standard_normal(n), np.eye(n))
+    ys = rng.standard_normal((T, m))
+    ys[rng.random(T) < 0.2] = np.nan
+    calls = []
+    real = trials.compiled_kalman_run()
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: calls.append(T) or real)
+    run = we.run_filter(prior, dyn, meas, ys, update_first=update_first)
+    assert calls == [T]
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: None)
+    ref = we.run_filter(prior, dyn, meas, ys, update_first=update_first)
+    tol = dict(rtol=1e-12, atol=1e-12)  # round-off: the compiled sums run in another order than BLAS's
+    for a in ("means", "covs"):
+        np.testing.assert_allclose(getattr(run, a), getattr(ref, a), **tol)
+    np.testing.assert_allclose(run.log_likelihoods, ref.log_likelihoods, **tol)
+    np.testing.assert_array_equal(run.measured, ref.measured)
+    assert run.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-12)
+    for k in range(T):
+        np.testing.assert_allclose(run.priors[k].cov, ref.priors[k].cov, **tol)
+        np.testing.assert_allclose(run.priors[k].mean, ref.priors[k].mean, **tol)
+        a, b = run.results[k], ref.results[k]
+        assert (a is None) == (b is None)
+        if a is None:
+            assert run.posteriors[k] is run.priors[k]
+            continue
+        for f in ("gain", "innovation", "innovation_cov"):
+            assert getattr(a, f).shape == getattr(b, f).shape
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), **tol)
+            assert not getattr(a, f).flags.writeable
+        assert a.log_likelihood == pytest.approx(b.log_likelihood, rel=1e-12, abs=1e-12)
+        assert a.posterior is run.posteriors[k]
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: real)
+    bad = ys.copy()
+    bad[5] = np.inf
+    with pytest.raises(ValueError, match=r"ys\[5\]: .*finite"):
+        we.run_filter(prior, dyn, meas, bad)
+
+
+def test_run_filter_takes_the_compiled_kernel_only_for_long_runs(monkeypatch):
+    """Short runs keep the NumPy loop; a process that has not loaded the kernel loads it only after
+    COMPILED_AFTER_STEPS steps of the NumPy loop (its first use costs ~1 s)."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import loop, trials
+    kernel = trials.compiled_kalman_run()
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN - 1) is None
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN) is kernel
+    fresh = lambda: None  # noqa: E731  (a kernel not loaded yet: its cache is empty)
+    fresh.cache_info = lambda: type("Info", (), {"currsize": 0})()
+    monkeypatch.setattr(trials, "compiled_kalman_run", fresh)
+    monkeypatch.setattr(loop, "_numpy_kalman_steps", [loop.COMPILED_AFTER_STEPS - 1])
+    assert loop._compiled_kernel_pays(10**6) is None

@@ -239,14 +239,17 @@ def _update_t(x, P, y, C, R, LR, lo, hi, xo, Po, ll, good, PCt, S, LS, Kg, LP, P
 
 
 @njit(cache=True)
-def kalman_trials_run(x0, P0, F, Q, C, R, LR, Y, measured, update_first, lo, hi, means, covs, lls):
+def kalman_trials_run(x0, P0, F, Q, C, R, LR, Y, measured, update_first, lo, hi, means, covs, lls,
+                      record, prior_means, prior_covs, gains, innovations, innovation_covs):
     """Run B trials over T steps in lockstep, entries-first (the trial axis last), into the outputs.
 
     ``x0`` (n, B), ``P0`` (n, n, B), ``Y`` (T, m, B) (zeros where unmeasured), ``measured`` (T, B) bool;
-    outputs ``means`` (T, n, B), ``covs`` (T, n, n, B), ``lls`` (T, B).  Every operation is a loop over the
-    B trials (contiguous), which the compiler vectorizes; the update is computed for every trial and kept
-    where measured.  Returns ``ok`` (B,) bool: False where a trial left the kernel's range at some step
-    (its outputs are not to be used).
+    outputs ``means`` (T, n, B), ``covs`` (T, n, n, B), ``lls`` (T, B).  With ``record`` also the priors
+    ``prior_means`` (T, n, B), ``prior_covs`` (T, n, n, B) and, at measured steps, the ``gains`` (T, n, m, B),
+    ``innovations`` (T, m, B) and ``innovation_covs`` (T, m, m, B) (without ``record`` these may be empty).
+    Every operation is a loop over the B trials (contiguous), which the compiler vectorizes; the update is
+    computed for every trial and kept where measured.  Returns ``ok`` (B,) bool: False where a trial left
+    the kernel's range at some step (its outputs are not to be used).
     """
     T, m, B = Y.shape
     n = x0.shape[0]
@@ -273,8 +276,15 @@ def kalman_trials_run(x0, P0, F, Q, C, R, LR, Y, measured, update_first, lo, hi,
             _predict_t(x, P, F, Q, xp, Pp, W)
             x, xp = xp, x
             P, Pp = Pp, P
+        if record:
+            prior_means[k] = x
+            prior_covs[k] = P
         step_good[:] = True
         _update_t(x, P, Y[k], C, R, LR, lo, hi, xu, Pu, ll, step_good, PCt, S, LS, Kg, LP, Phi, nu, z)
+        if record:
+            gains[k] = Kg
+            innovations[k] = nu
+            innovation_covs[k] = S
         mk = measured[k]
         for b in range(B):
             if mk[b]:

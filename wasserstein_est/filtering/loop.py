@@ -47,7 +47,7 @@ from ..types.gaussian import Gaussian, GaussianMixture
 from ..errors import AngleWarning
 from ..models.dynamics import LinearDynamics, NonlinearDynamics
 from ..updates.gsf import gsf_step
-from ..updates.kalman import (KalmanStep, fast_covariance_part, fast_mean_part, fast_y, check_linearization,
+from ..updates.kalman import (FAST_RANGE, KalmanStep, fast_covariance_part, fast_mean_part, fast_y, check_linearization,
                      diffuse_start, kalman_step, run_diffuse_head)
 from ..models.measurement import LinearMeasurement
 from ..models.nonlinear import NonlinearMeasurement
@@ -658,6 +658,90 @@ def _linear_schedule(n: int, dynamics, meas, dyn_at, meas_at, start: int, T: int
 _MODEL_LIMIT = 64
 
 
+#: Runs of at least this many steps with one linear model and sensor go to the compiled kernel
+#: (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`, with Numba) once it pays: when it is loaded
+#: in this process already, or once this process has run :data:`COMPILED_AFTER_STEPS` steps by the NumPy loop.
+COMPILED_MIN_RUN = 200
+#: The NumPy loop's steps after which a process loads the compiled kernel (its first use imports Numba and
+#: loads the machine code, ~1 s; the NumPy loop costs ~25-60 us a step, so 20000 steps have spent about as much).
+COMPILED_AFTER_STEPS = 20000
+_numpy_kalman_steps = [0]  # steps run by the NumPy loop in this process (one-element list: a mutable counter)
+
+
+def _compiled_kernel_pays(T: int):
+    """The compiled kernel if a run of T steps should use it (see :data:`COMPILED_MIN_RUN`), else None."""
+    from .trials import compiled_kalman_run
+
+    if T < COMPILED_MIN_RUN:
+        return None
+    if compiled_kalman_run.cache_info().currsize == 0 and _numpy_kalman_steps[0] < COMPILED_AFTER_STEPS:
+        return None
+    return compiled_kalman_run()
+
+
+def _measured_rows(rows: list, measured: np.ndarray, meas) -> np.ndarray:
+    """The measured rows stacked (K, m), validated as :func:`~wasserstein_est.updates.kalman.fast_y` (errors name ``ys[k]``)."""
+    idx = np.flatnonzero(measured)
+    picked = [rows[k] for k in idx]
+    if all(type(r) is np.ndarray and r.dtype == np.float64 and r.shape == (meas.dim_meas,) for r in picked):
+        Ym = np.array(picked).reshape(len(idx), meas.dim_meas)
+        if np.isfinite(Ym).all():
+            return Ym
+    out = np.empty((len(idx), meas.dim_meas))
+    for i, k in enumerate(idx):  # one by one: the first bad row raises its own error
+        try:
+            out[i] = fast_y(rows[k], meas)
+        except ValueError as exc:
+            raise ValueError(f"ys[{k}]: {exc}") from None
+    return out
+
+
+def _run_compiled_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
+                         update_first: bool) -> FilterRun | None:
+    """:func:`~wasserstein_est.run_filter` for one linear model and sensor (Joseph form) by the compiled kernel, or None.
+
+    The kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run` with one trial) runs the
+    recursion of :func:`~wasserstein_est.filtering.loop._run_linear_kalman` and records the priors, gains,
+    innovations and their covariances; here they are wrapped as the run's Gaussians and
+    :class:`~wasserstein_est.updates.kalman.KalmanStep` records (views of read-only arrays).  None -- the
+    NumPy loop then runs -- when the models change over the run, the kernel does not pay
+    (:data:`COMPILED_MIN_RUN`), or it declines a step (its guards are the NumPy kernel's; the NumPy loop then
+    raises or repairs as documented).  The numbers equal the NumPy loop's to round-off.
+    """
+    T = len(rows)
+    dyn, meas = dyns[0], sensors[0]
+    used = dyns[:T - 1] if update_first else dyns  # with update_first the last step's dynamics are not used
+    if dyn is None or any(d is not dyn for d in used) or any(m is not meas for m in sensors):
+        return None
+    run = _compiled_kernel_pays(T)
+    if run is None:
+        return None
+    n, m = belief.dim, meas.dim_meas
+    measured = np.array([r is not None for r in rows])
+    Y = np.zeros((T, m, 1))
+    Y[measured, :, 0] = _measured_rows(rows, measured, meas)
+    out = [np.empty((T, n, 1)), np.empty((T, n, n, 1)), np.empty((T, 1))]
+    rec = [np.empty((T, n, 1)), np.empty((T, n, n, 1)), np.empty((T, n, m, 1)), np.empty((T, m, 1)),
+           np.empty((T, m, m, 1))]
+    F, Q, C, R, LR = (np.array(a, dtype=float) for a in (dyn.F, dyn.Q, meas.C, meas.R, meas.R_factor))
+    with np.errstate(all="ignore"):
+        ok = run(np.array(belief.mean[:, None]), np.array(belief.cov[:, :, None]), F, Q, C, R, LR, Y,
+                 measured[:, None].copy(), update_first, FAST_RANGE[0], FAST_RANGE[1], *out, True, *rec)
+    if not ok[0]:
+        return None
+    means, covs, lls, pm, pc, gains, nus, Ss = (freeze(a[..., 0]) for a in (*out, *rec))
+    priors, posts, results = [None] * T, [None] * T, [None] * T
+    for k in range(T):
+        prior = priors[k] = Gaussian._wrap(pm[k], pc[k])
+        if measured[k]:
+            post = posts[k] = Gaussian._wrap(means[k], covs[k])
+            results[k] = KalmanStep(post, gains[k], nus[k], Ss[k], float(lls[k]))
+        else:
+            posts[k] = prior
+    return FilterRun(tuple(posts), tuple(priors), means, covs, freeze(measured), lls, float(np.sum(lls)),
+                     (None,) * T, tuple(results))
+
+
 def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
                        update_first: bool, *, covariance_form: str = "joseph", linearization: str = "unscented",
                        unscented_params: dict | None = None) -> FilterRun:
@@ -687,7 +771,12 @@ def _run_linear_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list,
         check_linearization(sensors[0], linearization)
         if covariance_form not in ("joseph", "standard"):
             raise ValueError(f"covariance_form must be 'joseph' or 'standard'; got {covariance_form!r}")
+    if covariance_form == "joseph":
+        compiled = _run_compiled_kalman(belief, dyns, sensors, rows, update_first)
+        if compiled is not None:
+            return compiled
     T = len(rows)
+    _numpy_kalman_steps[0] += T
     priors, posts, lls, results = [None] * T, [None] * T, [0.0] * T, [None] * T
     caches: dict = {}  # id(model) -> (model, {covariance bytes -> prediction / covariance part (None: declined)})
     user_errstate = np.geterr()

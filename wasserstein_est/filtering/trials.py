@@ -45,14 +45,13 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from .._validation import check_array, check_covariance, check_weights, freeze
 from ..types.gaussian import Gaussian, GaussianMixture, Frozen
 from ..models.dynamics import LinearDynamics
 from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
 from ..updates.kalman import (DIFFUSE_RATIO, FAST_RANGE, CovariancePartBatch, covariance_part_batch, kalman_step,
-                              mean_part_batch, run_diffuse_head, stack_right)
+                              mean_part_batch, run_diffuse_head, stack_right, whitened_sensor)
 from ..linalg import symmetric_part
 from ..models.measurement import LinearMeasurement
 from .prediction import predict
@@ -688,8 +687,10 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
 
 
 #: :func:`run_filter_trials` runs Gaussian trials by the compiled kernel (:func:`compiled_kalman_run`) from
-#: this many trial-steps on (below, Numba's import and the first call's cost are not worth it).
-COMPILED_MIN_STEPS = 2000
+#: this many trial-steps on (B T).  The first use in a process imports Numba and loads the kernel's machine code
+#: from Numba's cache (~1 s; the very first use after installation compiles it, ~20-60 s); below this size
+#: the NumPy recursion (~2.5 us a trial-step at n = 4, m = 2) does not pay for that.
+COMPILED_MIN_STEPS = 20000
 
 
 @functools.lru_cache(maxsize=1)
@@ -707,6 +708,12 @@ def compiled_kalman_run():
     except ImportError:
         return None
     return kalman_trials_run
+
+
+def _no_records(n: int, m: int) -> tuple:
+    """Empty record arrays for :func:`compiled_kalman_run` without ``record`` (the dimensions its signature has)."""
+    return (np.empty((0, n, 1)), np.empty((0, n, n, 1)), np.empty((0, n, m, 1)), np.empty((0, m, 1)),
+            np.empty((0, m, m, 1)))
 
 
 def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, rows: list,
@@ -729,7 +736,8 @@ def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.nda
     F, Q, C, R, LR = (np.array(a, dtype=float) for a in (dynamics.F, dynamics.Q, meas.C, meas.R, meas.R_factor))
     with np.errstate(all="ignore"):
         ok = run(np.array(belief.means.T, order="C"), np.array(belief.covs.transpose(1, 2, 0), order="C"),
-                 F, Q, C, R, LR, Yt, measured, update_first, FAST_RANGE[0], FAST_RANGE[1], means, covs, lls)
+                 F, Q, C, R, LR, Yt, measured, update_first, FAST_RANGE[0], FAST_RANGE[1], means, covs, lls,
+                 False, *_no_records(n, m))
     if not ok.all():
         return None
     means = np.ascontiguousarray(means.transpose(2, 0, 1))
@@ -744,7 +752,7 @@ def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarr
         L = np.linalg.cholesky(meas.R)
     except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion (as diffuse_start)
         return np.zeros(belief.n_trials, dtype=bool)
-    Cw = solve_triangular(L, meas.C, lower=True)
+    Cw = whitened_sensor(L, meas.C)
     seen = np.einsum("ij,bjk,ik->bi", Cw, belief.covs, Cw).max(axis=1)
     d = np.diagonal(belief.covs, axis1=-2, axis2=-1)
     top = d.max(axis=1)
@@ -764,10 +772,6 @@ def _run_diffuse_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray
     """
     B, T = Yall.shape[:2]
     n = belief.dim
-    if not mix:
-        compiled = _compiled_kalman_trials(belief, dynamics, meas, Yall, rows, update_first)
-        if compiled is not None:
-            return compiled
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
     measured[:] = ~np.isnan(Yall).all(axis=2)

@@ -856,6 +856,17 @@ def diffuse_predict(b: DiffuseBelief, dynamics, u=None) -> DiffuseBelief:
 DIFFUSE_RATIO = 1e4
 
 
+def whitened_sensor(L: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """:math:`L^{-1} C` for the lower Cholesky factor L of R, by NumPy's LAPACK solve.
+
+    SciPy's ``solve_triangular`` and its LAPACK ``trtrs`` (SciPy's own OpenBLAS) cost ~17 us to ~20 ms a
+    call on a 2 x 4 system here, the slow end when their threads contend with other work on the machine
+    (as :func:`~wasserstein_est.updates.ensemble.common.whiten` found), against a few microseconds for
+    ``numpy.linalg.solve``; ``run_filter`` calls this once per run.
+    """
+    return np.linalg.solve(L, C)
+
+
 def diffuse_start(belief: Gaussian, meas) -> bool:
     """Whether a Kalman run starts ``belief`` in the two-part form of :class:`DiffuseBelief` (:data:`~wasserstein_est.updates.kalman.DIFFUSE_RATIO`)."""
     if type(meas) is not LinearMeasurement or meas.dim_state != belief.dim:
@@ -864,7 +875,7 @@ def diffuse_start(belief: Gaussian, meas) -> bool:
         L = np.linalg.cholesky(meas.R)
     except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion
         return False
-    Cw = solve_triangular(L, meas.C, lower=True)
+    Cw = whitened_sensor(L, meas.C)
     seen = np.einsum("ij,jk,ik->i", Cw, belief.cov, Cw)
     d = np.diag(belief.cov)
     pos = d[d > 0]
