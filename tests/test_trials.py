@@ -11,6 +11,13 @@ Q = 0.01 * np.eye(2)
 DYN = we.LinearDynamics(F, Q)
 
 
+@pytest.fixture
+def numpy_loop(monkeypatch):
+    """run_filter's NumPy loop even where the compiled kernel would run (a test of the loop itself)."""
+    from wasserstein_est.filtering import loop
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: None)
+
+
 def _gaussians(rng, B, n=2):
     A = rng.standard_normal((B, n, n))
     return we.GaussianTrials(rng.standard_normal((B, n)), A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(n))
@@ -199,6 +206,7 @@ def test_fast_kernel_equals_the_guarded_general_update():
             assert fast.log_likelihood == pytest.approx(float(ref.log_likelihoods[0]), abs=1e-12)
 
 
+@pytest.mark.usefixtures("numpy_loop")
 @pytest.mark.parametrize("update_first", [False, True])
 def test_run_filter_fast_path_equals_the_general_loop(update_first):
     rng = np.random.default_rng(8)
@@ -238,6 +246,7 @@ def _kernel_loop(g, dyn, meas, ys):
     return out
 
 
+@pytest.mark.usefixtures("numpy_loop")
 @pytest.mark.parametrize("m", [1, 2])
 def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
     """Past the Riccati recursion's floating-point fixed point the covariance part is reused: same bits."""
@@ -251,12 +260,15 @@ def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
     np.testing.assert_array_equal(run.means, [r[0] for r in ref])
     np.testing.assert_array_equal(run.covs, [r[1] for r in ref])
     np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
-    # the reuse did happen: late steps share one covariance object, and it is read-only
-    assert run.posteriors[-1].cov is run.posteriors[-2].cov and run.results[-1].gain is run.results[-2].gain
+    # the reuse did happen: late steps share their covariance objects (a fixed point, or a 2-cycle: which one
+    # the recursion ends on depends on its round-off), and they are read-only
+    lag = 1 if run.posteriors[-1].cov is run.posteriors[-2].cov else 2
+    assert run.posteriors[-1].cov is run.posteriors[-1 - lag].cov and run.results[-1].gain is run.results[-1 - lag].gain
     assert not run.results[-1].gain.flags.writeable and not run.results[-1].innovation_cov.flags.writeable
     assert run.results[-1].innovation is not run.results[-2].innovation
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     """A model whose Riccati recursion ends on a 2-cycle in float64 (no fixed point) still reuses, bit for bit."""
     from wasserstein_est.filtering import loop as filtering
@@ -277,6 +289,7 @@ def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
     """After the fixed point a measurement the kernel cannot take meets the general update's guard."""
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
@@ -293,6 +306,7 @@ def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
     assert run.log_likelihoods[150] == ref[150][2] and run.log_likelihoods[150] < -8e307
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_fast_path_keeps_the_prediction_guard():
     huge = we.LinearDynamics(1e200 * np.eye(2), np.eye(2))
     with np.errstate(over="ignore"), pytest.raises(FloatingPointError, match="not finite"):
@@ -300,6 +314,7 @@ def test_run_filter_fast_path_keeps_the_prediction_guard():
                       np.ones((3, 1)))
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_kernels_tolerate_a_user_error_state_of_raise_and_name_what_overflows():
     """np.seterr(all="raise") does not turn a harmless underflow into an error; overflow gets our message."""
     tiny = we.Gaussian(np.zeros(2), 1e-200 * np.eye(2))

@@ -262,8 +262,8 @@ class _CovariancePart(NamedTuple):
     post_cov: np.ndarray  #: the posterior covariance (n, n), read-only
     gain: np.ndarray  #: K (n, m), read-only
     S: np.ndarray  #: C P C^T + R (m, m), read-only
-    chol: np.ndarray | None  #: lower Cholesky factor of S, None for the scalar-sensor form (``gain[:, 0]`` and
-    #: ``S[0, 0]`` suffice there)
+    chol: np.ndarray | tuple | None  #: lower Cholesky factor of S; None for the scalar-sensor form (``gain[:, 0]``
+    #: and ``S[0, 0]`` suffice there), the floats (l00, l10, l11) for a 2-D sensor
     log_norm: float  #: log det S + m log(2 pi)
 
 
@@ -276,8 +276,11 @@ def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _Cov
     """
     m, n = C.shape
     if covariance_form == "joseph":
-        return (_fast_scalar_covariance(cov, C[0], float(R[0, 0])) if m == 1
-                else _fast_joseph_covariance(cov, C, R, R_factor))
+        if m == 1:
+            return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
+        if m == 2:
+            return _fast_pair_covariance(cov, C, R, R_factor)
+        return _fast_joseph_covariance(cov, C, R, R_factor)
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
@@ -334,6 +337,48 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
 
 
+def _fast_pair_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
+    r"""The Joseph-form covariance part for a 2-D sensor: S, its Cholesky factor and inverse in closed form.
+
+    With :math:`G = C L_P` and :math:`S = G G^T + R = [[a, b], [b, d]]`: :math:`L_S = [[\sqrt a, 0], [l_{10}, l_{11}]]`,
+    :math:`l_{10} = b / \sqrt a`, :math:`l_{11} = \sqrt{d - l_{10}^2}`, and
+    :math:`S^{-1} = L_S^{-T} L_S^{-1}` in Python floats (a LAPACK call costs more than the arithmetic);
+    :math:`K = (S^{-1} C P)^T` and :math:`P^+ = \Phi \Phi^T`,
+    :math:`\Phi = [L_P - K C L_P,\; K L_R]` as :func:`~wasserstein_est.updates.kalman._fast_joseph_covariance`.
+    ``chol`` is the tuple :math:`(l_{00}, l_{10}, l_{11})`, which
+    :func:`~wasserstein_est.updates.kalman.fast_mean_part` uses in floats too.
+    """
+    n = C.shape[1]
+    LP, info = dpotrf(cov, lower=1, clean=1)
+    if info != 0:  # singular P: the eigendecomposition factor of the general path
+        return None
+    G = C @ LP  # (2, n)
+    (s00, s01), (_, s11) = (G @ G.T).tolist()  # a Gram product (BLAS syrk): exactly symmetric
+    (r00, r01), (_, r11) = R.tolist()
+    a, b, d = s00 + r00, s01 + r01, s11 + r11
+    lo, hi = FAST_RANGE  # the range that needs no rescaling: max |S_ij| = max(a, d) for positive definite S
+    if not (a > 0.0 and d > 0.0 and a < hi and d < hi and (a > lo or d > lo)):  # also False for NaN
+        return None
+    l00 = math.sqrt(a)
+    l10 = b / l00
+    t = d - l10 * l10
+    if not t > 0.0:
+        return None
+    l11 = math.sqrt(t)
+    u, v, w = 1.0 / l00, -l10 / (l00 * l11), 1.0 / l11  # L_S^-1 = [[u, 0], [v, w]]
+    X = np.array([[u * u + v * v, v * w], [v * w, w * w]]) @ (C @ cov)  # S^-1 C P, (2, n)
+    gain = freeze(X).T  # (n, 2) = P C^T S^-1
+    F = np.empty((n, n + 2))
+    np.subtract(LP, gain @ G, out=F[:, :n])
+    np.matmul(gain, R_factor, out=F[:, n:])
+    post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
+    # PSD: a finite trace bounds every entry (|P_ij| <= sqrt(P_ii P_jj)); NaN propagates to it
+    if not math.isfinite(post_cov.trace()):
+        return None
+    log_norm = _log_det_factor([l00, l11]) + 2.0 * LOG_2PI
+    return _CovariancePart(freeze(post_cov), gain, freeze(np.array([[a, b], [b, d]])), (l00, l10, l11), log_norm)
+
+
 def _log_det_factor(diag: list) -> float:
     """log det(L L^T) from the (positive) diagonal of L: one log of the product unless it could under/overflow."""
     p = math.prod(diag)
@@ -375,6 +420,14 @@ def fast_mean_part(mean, y, C, part: _CovariancePart):
         post_mean = mean + part.gain[:, 0] * nu
         loglik = -0.5 * (nu * nu / part.S[0, 0] + part.log_norm)
         nu = freeze(np.array([nu]))
+    elif type(part.chol) is tuple:  # 2-D sensor: L_S's entries as floats
+        nu = freeze(y - C @ mean)
+        n0, n1 = nu.tolist()
+        l00, l10, l11 = part.chol
+        z0 = n0 / l00
+        z1 = (n1 - l10 * z0) / l11
+        post_mean = mean + part.gain @ nu
+        loglik = -0.5 * (z0 * z0 + z1 * z1 + part.log_norm)
     else:
         nu = freeze(y - C @ mean)
         z, _ = dpotrs(part.chol, nu, lower=1)
