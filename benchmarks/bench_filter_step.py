@@ -16,6 +16,11 @@ missing measurement rows of each case:
 - ``kalman_update`` alone against ``KalmanFilter.update`` (both models);
 - ``gsf_update`` at M = 10, n = 2, scalar sensor, against a loop of 10 FilterPy updates and their
   likelihoods (the weights); ``bench_gsf_update.py`` has more sizes.
+
+With Numba installed, runs of >= 200 steps with one linear model and sensor go to the compiled kernel
+(:func:`wasserstein_est.filtering.trials.compiled_kalman_run`) once a process has loaded it or run 20000 steps
+of the NumPy loop; it is loaded here before the rounds (its one-time cost, ~1 s, is not timed), and the rows
+marked "NumPy loop" time the same call with the compiled kernel switched off, in the same rounds.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine_line, print_table  # noqa: E402
 
 import wasserstein_est as we  # noqa: E402
+from wasserstein_est.filtering import loop as loop_module  # noqa: E402
 
 T = 1000
 
@@ -80,6 +86,19 @@ def _filterpy_update(meas, x0, P0, y):
     return update
 
 
+def _numpy_loop(fn):
+    """fn with run_filter's compiled kernel switched off (its NumPy loop)."""
+    def run():
+        saved = loop_module.COMPILED_MIN_RUN
+        loop_module.COMPILED_MIN_RUN = float("inf")
+        try:
+            fn()
+        finally:
+            loop_module.COMPILED_MIN_RUN = saved
+
+    return run
+
+
 def cases():
     """name -> (ours, FilterPy's, calls per timing, n, m, missing share, target)."""
     dyn = we.LinearDynamics([[1.0, 1.0], [0.0, 1.0]], 0.01 * np.eye(2))
@@ -108,6 +127,11 @@ def cases():
         out[f"run_filter, Kalman, 4-state CV, 1000 steps, {share:.0%} missing, per step"] = (
             lambda ysm=ysm: we.run_filter(g4, dyn4, meas4, ysm),
             _filterpy_run(dyn4, meas4, g4.mean.copy(), g4.cov.copy(), ysm), T, 4, 2, share, "<= 1")
+    for share in (0.0, 0.2):
+        ysm = _missing(ys4, share, 2)
+        out[f"the same, {share:.0%} missing, NumPy loop"] = (
+            _numpy_loop(lambda ysm=ysm: we.run_filter(g4, dyn4, meas4, ysm)),
+            _filterpy_run(dyn4, meas4, g4.mean.copy(), g4.cov.copy(), ysm), T, 4, 2, share, "(none)")
     y, y4 = np.array([0.3]), np.array([0.3, -0.2])
     out["kalman_update vs KalmanFilter.update"] = (
         lambda: we.kalman_update(g, meas, y), _filterpy_update(meas, x0, P0, y), 1, 2, 1, 0.0, "<= 1.2")
@@ -141,6 +165,9 @@ def main() -> None:
     args = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
+    from wasserstein_est.filtering.trials import compiled_kalman_run
+
+    compiled = compiled_kalman_run() is not None  # loaded before the rounds: its one-time cost is not timed
     table = cases()
     times = {k: ([], []) for k in table}
     with threadpool_limits(1):
@@ -151,6 +178,7 @@ def main() -> None:
                     side.append(min(timeit.repeat(fn, number=number, repeat=3)) / number / per)
     load = os.getloadavg()
     print(f"machine: {machine_line()}; BLAS 1 thread; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"compiled Kalman kernel (Numba): {'loaded' if compiled else 'not available'}")
     rows = []
     for k, (_, _, _, n, m, share, target) in table.items():
         a, b = (np.array(v) for v in times[k])

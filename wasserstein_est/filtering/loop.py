@@ -660,7 +660,7 @@ _MODEL_LIMIT = 64
 
 #: Runs of at least this many steps with one linear model and sensor go to the compiled kernel
 #: (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`, with Numba) once it pays: when it is loaded
-#: in this process already, or once this process has run :data:`COMPILED_AFTER_STEPS` steps by the NumPy loop.
+#: in this process already, or once this process has run :data:`~wasserstein_est.filtering.loop.COMPILED_AFTER_STEPS` steps by the NumPy loop.
 COMPILED_MIN_RUN = 200
 #: The NumPy loop's steps after which a process loads the compiled kernel (its first use imports Numba and
 #: loads the machine code, ~1 s; the NumPy loop costs ~25-60 us a step, so 20000 steps have spent about as much).
@@ -669,7 +669,7 @@ _numpy_kalman_steps = [0]  # steps run by the NumPy loop in this process (one-el
 
 
 def _compiled_kernel_pays(T: int):
-    """The compiled kernel if a run of T steps should use it (see :data:`COMPILED_MIN_RUN`), else None."""
+    """The compiled kernel if a run of T steps should use it (see :data:`~wasserstein_est.filtering.loop.COMPILED_MIN_RUN`), else None."""
     from .trials import compiled_kalman_run
 
     if T < COMPILED_MIN_RUN:
@@ -703,9 +703,9 @@ def _run_compiled_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list
     The kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run` with one trial) runs the
     recursion of :func:`~wasserstein_est.filtering.loop._run_linear_kalman` and records the priors, gains,
     innovations and their covariances; here they are wrapped as the run's Gaussians and
-    :class:`~wasserstein_est.updates.kalman.KalmanStep` records (views of read-only arrays).  None -- the
+    :class:`~wasserstein_est.KalmanStep` records (views of read-only arrays).  None -- the
     NumPy loop then runs -- when the models change over the run, the kernel does not pay
-    (:data:`COMPILED_MIN_RUN`), or it declines a step (its guards are the NumPy kernel's; the NumPy loop then
+    (:data:`~wasserstein_est.filtering.loop.COMPILED_MIN_RUN`), or it declines a step (its guards are the NumPy kernel's; the NumPy loop then
     raises or repairs as documented).  The numbers equal the NumPy loop's to round-off.
     """
     T = len(rows)

@@ -36,6 +36,13 @@ splits a group into the trials with and without one (``_Groups``), and the
 part is computed once per group.  The kernels are those of
 :mod:`wasserstein_est.updates.kalman` (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`):
 closed-form factors and solves, entries-first, for long stacks of small matrices.
+
+Compiled.  With Numba installed, Gaussian trials of at least :data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`
+trial-steps run by one compiled call over the whole run
+(:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`, :mod:`wasserstein_est.filtering._trials_numba`): the same formulas
+and guards, in the same entries-first layout, without NumPy's per-call cost (~3x the NumPy
+recursion at n = 4, m = 2).  A trial it declines sends the run back to the NumPy recursion above,
+so the results and errors are those documented here (to round-off).
 """
 
 from __future__ import annotations
@@ -686,7 +693,7 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
 
 
-#: :func:`run_filter_trials` runs Gaussian trials by the compiled kernel (:func:`compiled_kalman_run`) from
+#: :func:`~wasserstein_est.run_filter_trials` runs Gaussian trials by the compiled kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`) from
 #: this many trial-steps on (B T).  The first use in a process imports Numba and loads the kernel's machine code
 #: from Numba's cache (~1 s; the very first use after installation compiles it, ~20-60 s); below this size
 #: the NumPy recursion (~2.5 us a trial-step at n = 4, m = 2) does not pay for that.
@@ -695,10 +702,10 @@ COMPILED_MIN_STEPS = 20000
 
 @functools.lru_cache(maxsize=1)
 def compiled_kalman_run():
-    """The Numba-compiled Kalman recursion over trials (:func:`._trials_numba.kalman_trials_run`), or None.
+    """The Numba-compiled Kalman recursion over trials (:func:`~wasserstein_est.filtering._trials_numba.kalman_trials_run`), or None.
 
     None without Numba or with ``WASSERSTEIN_EST_NUMBA=0`` in the environment (as the robust filter's
-    compiled backend, :func:`~wasserstein_est.updates.robust.frank_wolfe.compiled_kernel`).  Imported on
+    compiled backend, ``updates.robust.frank_wolfe.compiled_kernel``).  Imported on
     first use, so that ``import wasserstein_est`` does not load Numba.
     """
     if os.environ.get("WASSERSTEIN_EST_NUMBA", "1") == "0":
@@ -711,16 +718,16 @@ def compiled_kalman_run():
 
 
 def _no_records(n: int, m: int) -> tuple:
-    """Empty record arrays for :func:`compiled_kalman_run` without ``record`` (the dimensions its signature has)."""
+    """Empty record arrays for :func:`~wasserstein_est.filtering.trials.compiled_kalman_run` without ``record`` (the dimensions its signature has)."""
     return (np.empty((0, n, 1)), np.empty((0, n, n, 1)), np.empty((0, n, m, 1)), np.empty((0, m, 1)),
             np.empty((0, m, m, 1)))
 
 
 def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, rows: list,
                             update_first: bool) -> TrialsRun | None:
-    """:func:`run_filter_trials` for Gaussian trials by the compiled kernel, or None (the NumPy recursion then runs).
+    """:func:`~wasserstein_est.run_filter_trials` for Gaussian trials by the compiled kernel, or None (the NumPy recursion then runs).
 
-    None without the kernel, for fewer than :data:`COMPILED_MIN_STEPS` trial-steps, or when a trial leaves the
+    None without the kernel, for fewer than :data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS` trial-steps, or when a trial leaves the
     kernel's range (its guards are the NumPy kernel's; the NumPy recursion then recomputes the run and raises
     or repairs as documented).  The numbers equal the NumPy recursion's to round-off (the sums run in another
     order).
