@@ -701,7 +701,7 @@ def _run_compiled_kalman(belief: Gaussian, dyns: list, sensors: list, rows: list
     """:func:`~wasserstein_est.run_filter` for one linear model and sensor (Joseph form) by the compiled kernel, or None.
 
     The kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run` with one trial) runs the
-    recursion of :func:`~wasserstein_est.filtering.loop._run_linear_kalman` and records the priors, gains,
+    recursion of the NumPy loop below and records the priors, gains,
     innovations and their covariances; here they are wrapped as the run's Gaussians and
     :class:`~wasserstein_est.KalmanStep` records (views of read-only arrays).  None -- the
     NumPy loop then runs -- when the models change over the run, the kernel does not pay

@@ -221,7 +221,7 @@ def linear_update_batch(
 
 
 #: The fast path of a single-Gaussian linear update runs only where every guard of
-#: :func:`~wasserstein_est.updates.kalman.linear_update_batch` is certainly silent: max |S| inside this range (no scaling is needed:
+#: :func:`~wasserstein_est.updates.kalman.linear_update_batch` is certainly silent: the largest entry of S (in absolute value) inside this range (no scaling is needed:
 #: the power-of-two scaling is exact, so the unscaled arithmetic gives the same numbers), S, P and R
 #: positive definite (Cholesky succeeds), and every result finite.  Anything else goes through
 #: :func:`~wasserstein_est.updates.kalman.linear_update_batch`, which raises its documented errors or returns the guarded result.
