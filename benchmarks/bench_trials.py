@@ -14,7 +14,8 @@ their covariances; after ~10 steps nearly every trial is its own group).  Filter
 ``update(None)`` on a missing row.
 
 Gaussian trials run by the compiled lockstep kernel when Numba is installed
-(:mod:`wasserstein_est.filtering._trials_numba`); the column "NumPy recursion" times the same call with the
+(:mod:`wasserstein_est.filtering._trials_numba`), loaded here before the rounds (a process loads it by itself
+once it has run 400000 trial-steps by NumPy); the column "NumPy recursion" times the same call with the
 compiled kernel switched off (``COMPILED_MIN_STEPS`` raised above B T), interleaved in the same rounds.
 """
 
@@ -125,9 +126,13 @@ def main() -> None:
     cases[(2, f"GSF M={M}, one prior")] = (lambda: we.run_filter_trials(mt, dyn, meas, ys), gsf_loop, 2, 1, 0.0,
                                           ">= 30x (loop: predict + gsf_update)")
     per = {name: ([], [], []) for name in cases}
+    from wasserstein_est.filtering.trials import compiled_kalman_run
+
+    compiled = compiled_kalman_run() is not None  # loaded before the rounds: its one-time cost (~1 s) is not timed
+    print(f"compiled Kalman kernel (Numba): {'loaded' if compiled else 'not available'}")
     with threadpool_limits(1):
         for name, (batched, *_rest) in cases.items():
-            batched()  # the compiled kernel's first call (loaded from Numba's cache, or compiled) is not timed
+            batched()  # warm-up
         for _ in range(args.repeats):  # interleaved rounds: a change of machine speed hits both sides of a ratio
             for name, (batched, loop, *_rest) in cases.items():
                 per[name][0].append(_seconds(batched) / (B * T))

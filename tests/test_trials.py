@@ -471,8 +471,29 @@ def test_run_filter_takes_the_compiled_kernel_only_for_long_runs(monkeypatch):
     kernel = trials.compiled_kalman_run()
     assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN - 1) is None
     assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN) is kernel
-    fresh = lambda: None  # noqa: E731  (a kernel not loaded yet: its cache is empty)
+    loaded = object()
+    fresh = lambda: loaded  # noqa: E731  (a kernel not loaded yet: its cache is empty)
     fresh.cache_info = lambda: type("Info", (), {"currsize": 0})()
     monkeypatch.setattr(trials, "compiled_kalman_run", fresh)
     monkeypatch.setattr(loop, "_numpy_kalman_steps", [loop.COMPILED_AFTER_STEPS - 1])
     assert loop._compiled_kernel_pays(10**6) is None
+    monkeypatch.setattr(loop, "_numpy_kalman_steps", [loop.COMPILED_AFTER_STEPS])
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN) is loaded
+
+
+def test_run_filter_trials_take_the_compiled_kernel_once_it_pays(monkeypatch):
+    """Small runs keep the NumPy recursion; a process that has not loaded the kernel loads it only once
+    COMPILED_AFTER_STEPS trial-steps have run by NumPy (its first use costs ~1 s)."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    kernel = trials.compiled_kalman_run()
+    assert trials._compiled_kernel_pays(trials.COMPILED_MIN_STEPS - 1) is None
+    assert trials._compiled_kernel_pays(trials.COMPILED_MIN_STEPS) is kernel
+    loaded = object()
+    fresh = lambda: loaded  # noqa: E731  (a kernel not loaded yet: its cache is empty)
+    fresh.cache_info = lambda: type("Info", (), {"currsize": 0})()
+    monkeypatch.setattr(trials, "compiled_kalman_run", fresh)
+    monkeypatch.setattr(trials, "_numpy_trial_steps", [0])
+    assert trials._compiled_kernel_pays(trials.COMPILED_AFTER_STEPS - 1) is None
+    monkeypatch.setattr(trials, "_numpy_trial_steps", [1])
+    assert trials._compiled_kernel_pays(trials.COMPILED_AFTER_STEPS - 1) is loaded

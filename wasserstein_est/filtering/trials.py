@@ -38,7 +38,7 @@ part is computed once per group.  The kernels are those of
 closed-form factors and solves, entries-first, for long stacks of small matrices.
 
 Compiled.  With Numba installed, Gaussian trials of at least :data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`
-trial-steps run by one compiled call over the whole run
+trial-steps run by one compiled call over the whole run, once its one-time cost pays
 (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`, :mod:`wasserstein_est.filtering._trials_numba`): the same formulas
 and guards, in the same entries-first layout, without NumPy's per-call cost (~3x the NumPy
 recursion at n = 4, m = 2).  A trial it declines sends the run back to the NumPy recursion above,
@@ -693,11 +693,26 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
 
 
-#: :func:`~wasserstein_est.run_filter_trials` runs Gaussian trials by the compiled kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`) from
-#: this many trial-steps on (B T).  The first use in a process imports Numba and loads the kernel's machine code
-#: from Numba's cache (~1 s; the very first use after installation compiles it, ~20-60 s); below this size
-#: the NumPy recursion (~2.5 us a trial-step at n = 4, m = 2) does not pay for that.
+#: :func:`~wasserstein_est.run_filter_trials` runs Gaussian trials of at least this many trial-steps (B T) by the
+#: compiled kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`) once it pays: when it is loaded
+#: in this process already, or once this process has run
+#: :data:`~wasserstein_est.filtering.trials.COMPILED_AFTER_STEPS` trial-steps by the NumPy recursion (this call's
+#: included).
 COMPILED_MIN_STEPS = 20000
+#: The first use of the compiled kernel in a process imports Numba and loads its machine code from Numba's cache
+#: (~1 s here; the very first use after installation compiles it, 20-60 s); the NumPy recursion costs ~1-2.5 us a
+#: trial-step, so this many trial-steps have spent about as much.
+COMPILED_AFTER_STEPS = 400000
+_numpy_trial_steps = [0]  # trial-steps of Gaussian trials run by the NumPy recursion in this process
+
+
+def _compiled_kernel_pays(steps: int):
+    """The compiled kernel if a run of ``steps`` trial-steps should use it (:data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`), else None."""
+    if steps < COMPILED_MIN_STEPS:
+        return None
+    if compiled_kalman_run.cache_info().currsize == 0 and _numpy_trial_steps[0] + steps < COMPILED_AFTER_STEPS:
+        return None
+    return compiled_kalman_run()
 
 
 @functools.lru_cache(maxsize=1)
@@ -727,14 +742,15 @@ def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.nda
                             update_first: bool) -> TrialsRun | None:
     """:func:`~wasserstein_est.run_filter_trials` for Gaussian trials by the compiled kernel, or None (the NumPy recursion then runs).
 
-    None without the kernel, for fewer than :data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS` trial-steps, or when a trial leaves the
+    None without the kernel, when it does not pay (:data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`), or when a trial leaves the
     kernel's range (its guards are the NumPy kernel's; the NumPy recursion then recomputes the run and raises
     or repairs as documented).  The numbers equal the NumPy recursion's to round-off (the sums run in another
     order).
     """
     B, T, m = Yall.shape
-    run = compiled_kalman_run() if B * T >= COMPILED_MIN_STEPS else None
+    run = _compiled_kernel_pays(B * T)
     if run is None:
+        _numpy_trial_steps[0] += B * T
         return None
     n = belief.dim
     measured = np.stack([r[1] for r in rows])  # (T, B)
