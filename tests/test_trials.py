@@ -11,6 +11,13 @@ Q = 0.01 * np.eye(2)
 DYN = we.LinearDynamics(F, Q)
 
 
+@pytest.fixture
+def numpy_loop(monkeypatch):
+    """run_filter's NumPy loop even where the compiled kernel would run (a test of the loop itself)."""
+    from wasserstein_est.filtering import loop
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: None)
+
+
 def _gaussians(rng, B, n=2):
     A = rng.standard_normal((B, n, n))
     return we.GaussianTrials(rng.standard_normal((B, n)), A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(n))
@@ -199,6 +206,7 @@ def test_fast_kernel_equals_the_guarded_general_update():
             assert fast.log_likelihood == pytest.approx(float(ref.log_likelihoods[0]), abs=1e-12)
 
 
+@pytest.mark.usefixtures("numpy_loop")
 @pytest.mark.parametrize("update_first", [False, True])
 def test_run_filter_fast_path_equals_the_general_loop(update_first):
     rng = np.random.default_rng(8)
@@ -238,6 +246,7 @@ def _kernel_loop(g, dyn, meas, ys):
     return out
 
 
+@pytest.mark.usefixtures("numpy_loop")
 @pytest.mark.parametrize("m", [1, 2])
 def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
     """Past the Riccati recursion's floating-point fixed point the covariance part is reused: same bits."""
@@ -251,12 +260,15 @@ def test_run_filter_reuses_the_converged_covariance_bit_for_bit(m):
     np.testing.assert_array_equal(run.means, [r[0] for r in ref])
     np.testing.assert_array_equal(run.covs, [r[1] for r in ref])
     np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
-    # the reuse did happen: late steps share one covariance object, and it is read-only
-    assert run.posteriors[-1].cov is run.posteriors[-2].cov and run.results[-1].gain is run.results[-2].gain
+    # the reuse did happen: late steps share their covariance objects (a fixed point, or a 2-cycle: which one
+    # the recursion ends on depends on its round-off), and they are read-only
+    lag = 1 if run.posteriors[-1].cov is run.posteriors[-2].cov else 2
+    assert run.posteriors[-1].cov is run.posteriors[-1 - lag].cov and run.results[-1].gain is run.results[-1 - lag].gain
     assert not run.results[-1].gain.flags.writeable and not run.results[-1].innovation_cov.flags.writeable
     assert run.results[-1].innovation is not run.results[-2].innovation
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     """A model whose Riccati recursion ends on a 2-cycle in float64 (no fixed point) still reuses, bit for bit."""
     from wasserstein_est.filtering import loop as filtering
@@ -277,6 +289,7 @@ def test_run_filter_reuses_a_floating_point_cycle_of_covariances(monkeypatch):
     np.testing.assert_array_equal(run.log_likelihoods, [r[2] for r in ref])
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
     """After the fixed point a measurement the kernel cannot take meets the general update's guard."""
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
@@ -293,6 +306,7 @@ def test_run_filter_reuse_still_hands_a_far_measurement_to_the_guarded_update():
     assert run.log_likelihoods[150] == ref[150][2] and run.log_likelihoods[150] < -8e307
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_run_filter_fast_path_keeps_the_prediction_guard():
     huge = we.LinearDynamics(1e200 * np.eye(2), np.eye(2))
     with np.errstate(over="ignore"), pytest.raises(FloatingPointError, match="not finite"):
@@ -300,6 +314,7 @@ def test_run_filter_fast_path_keeps_the_prediction_guard():
                       np.ones((3, 1)))
 
 
+@pytest.mark.usefixtures("numpy_loop")
 def test_kernels_tolerate_a_user_error_state_of_raise_and_name_what_overflows():
     """np.seterr(all="raise") does not turn a harmless underflow into an error; overflow gets our message."""
     tiny = we.Gaussian(np.zeros(2), 1e-200 * np.eye(2))
@@ -332,3 +347,155 @@ def test_run_filter_takes_stacked_trials():
         we.run_filter(gt, DYN, meas, ys, update="gsf")
     with pytest.raises(ValueError, match="no progress"):  # the batched path has no per-step callback
         we.run_filter(gt, DYN, meas, ys, progress=lambda k, T: None)
+
+
+def _cv(n):
+    """A constant-velocity model of n/2 positions and velocities (unit step)."""
+    h = n // 2
+    I, Z = np.eye(h), np.zeros((h, h))
+    return we.LinearDynamics(np.block([[I, I], [Z, I]]), 0.01 * np.block([[I / 3, I / 2], [I / 2, I]]))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("update_first", [False, True])
+def test_compiled_kalman_trials_equal_the_numpy_recursion(m, update_first, monkeypatch):
+    """The compiled lockstep kernel (Numba) against the NumPy recursion and per-trial run_filter, to round-off."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    assert trials.compiled_kalman_run() is not None
+    rng = np.random.default_rng(40 + m)
+    n, B, T = 4, 40, 60
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", B * T)  # the compiled kernel runs
+    dyn = _cv(n)
+    meas = we.LinearMeasurement(np.eye(m, n) + 0.1 * rng.standard_normal((m, n)), 0.3 * np.eye(m) + 0.05)
+    gt = _gaussians(rng, B, n)
+    ys = rng.standard_normal((B, T, m))
+    ys[rng.random((B, T)) < 0.2] = np.nan  # 20 % of the rows missing
+    ys[:, 7] = np.nan
+    run = we.run_filter_trials(gt, dyn, meas, ys, update_first=update_first)
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", float("inf"))
+    ref = we.run_filter_trials(gt, dyn, meas, ys, update_first=update_first)
+    # round-off: the compiled sums run in another order than BLAS's (a few ulps per step, relative)
+    np.testing.assert_allclose(run.means, ref.means, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(run.covs, ref.covs, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(run.log_likelihoods, ref.log_likelihoods, rtol=1e-12, atol=1e-11)
+    np.testing.assert_array_equal(run.measured, ref.measured)
+    np.testing.assert_array_equal(run.covs, np.swapaxes(run.covs, -1, -2))  # exactly symmetric, as the NumPy path
+    for b in (0, 17):
+        one = we.run_filter(gt.trial(b), dyn, meas, ys[b], update_first=update_first)
+        np.testing.assert_allclose(run.means[b], one.means, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(run.covs[b], one.covs, rtol=1e-12, atol=1e-12)
+        assert run.log_likelihood[b] == pytest.approx(one.log_likelihood, rel=1e-12, abs=1e-10)
+
+
+def test_compiled_kalman_trials_hand_a_trial_outside_their_range_to_the_numpy_recursion(monkeypatch):
+    """A singular prior (its Cholesky factor fails) leaves the compiled kernel; the run then equals the per-trial
+    filter, whose guards take the eigendecomposition factor."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    rng = np.random.default_rng(50)
+    n, B, T = 2, 50, 50
+    monkeypatch.setattr(trials, "COMPILED_MIN_STEPS", B * T)
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    gt = _gaussians(rng, B, n)
+    covs = gt.covs.copy()
+    covs[3] = [[1.0, 1.0], [1.0, 1.0]]  # singular: the eigendecomposition factor of the guarded path
+    means = gt.means.copy()
+    gt2 = we.GaussianTrials(means, covs)
+    ys = rng.standard_normal((B, T, 1))
+    kernel = trials.compiled_kalman_run()
+    ok = kernel(np.array(means.T, order="C"), np.array(covs.transpose(1, 2, 0), order="C"), DYN.F.copy(), DYN.Q.copy(),
+                meas.C.copy(), meas.R.copy(), meas.R_factor.copy(), np.ascontiguousarray(ys.transpose(1, 2, 0)),
+                np.ones((T, B), dtype=bool), True, *we.updates.kalman.FAST_RANGE, np.empty((T, n, B)),
+                np.empty((T, n, n, B)), np.empty((T, B)), False, *trials._no_records(n, 1))
+    assert not ok[3] and ok.sum() == B - 1  # update first: the singular prior's factor fails at step 0
+    run = we.run_filter_trials(gt2, DYN, meas, ys, update_first=True)
+    for b in (3, 10):
+        one = we.run_filter(gt2.trial(b), DYN, meas, ys[b], update_first=True)
+        np.testing.assert_allclose(run.means[b], one.means, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(run.covs[b], one.covs, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n, m", [(2, 1), (4, 2)])  # observable models: the covariances stay O(1)
+@pytest.mark.parametrize("update_first", [False, True])
+def test_run_filter_by_the_compiled_kernel_equals_the_numpy_loop(n, m, update_first, monkeypatch):
+    """run_filter's compiled path (one trial of the lockstep kernel, Numba) against its NumPy loop: every
+    recorded number to round-off, unmeasured steps' posteriors are their priors, and a bad row names ys[k]."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import loop, trials
+    assert trials.compiled_kalman_run() is not None  # loaded: runs of COMPILED_MIN_RUN steps or more use it
+    rng = np.random.default_rng(60 + m)
+    T = 300
+    dyn = _cv(n)
+    meas = we.LinearMeasurement(np.eye(m, n) + 0.1 * rng.standard_normal((m, n)), 0.3 * np.eye(m) + 0.05)
+    prior = we.Gaussian(rng.standard_normal(n), np.eye(n))
+    ys = rng.standard_normal((T, m))
+    ys[rng.random(T) < 0.2] = np.nan
+    calls = []
+    real = trials.compiled_kalman_run()
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: calls.append(T) or real)
+    run = we.run_filter(prior, dyn, meas, ys, update_first=update_first)
+    assert calls == [T]
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: None)
+    ref = we.run_filter(prior, dyn, meas, ys, update_first=update_first)
+    tol = dict(rtol=1e-12, atol=1e-12)  # round-off: the compiled sums run in another order than BLAS's
+    for a in ("means", "covs"):
+        np.testing.assert_allclose(getattr(run, a), getattr(ref, a), **tol)
+    np.testing.assert_allclose(run.log_likelihoods, ref.log_likelihoods, **tol)
+    np.testing.assert_array_equal(run.measured, ref.measured)
+    assert run.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-12)
+    for k in range(T):
+        np.testing.assert_allclose(run.priors[k].cov, ref.priors[k].cov, **tol)
+        np.testing.assert_allclose(run.priors[k].mean, ref.priors[k].mean, **tol)
+        a, b = run.results[k], ref.results[k]
+        assert (a is None) == (b is None)
+        if a is None:
+            assert run.posteriors[k] is run.priors[k]
+            continue
+        for f in ("gain", "innovation", "innovation_cov"):
+            assert getattr(a, f).shape == getattr(b, f).shape
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), **tol)
+            assert not getattr(a, f).flags.writeable
+        assert a.log_likelihood == pytest.approx(b.log_likelihood, rel=1e-12, abs=1e-12)
+        assert a.posterior is run.posteriors[k]
+    monkeypatch.setattr(loop, "_compiled_kernel_pays", lambda T: real)
+    bad = ys.copy()
+    bad[5] = np.inf
+    with pytest.raises(ValueError, match=r"ys\[5\]: .*finite"):
+        we.run_filter(prior, dyn, meas, bad)
+
+
+def test_run_filter_takes_the_compiled_kernel_only_for_long_runs(monkeypatch):
+    """Short runs keep the NumPy loop; a process that has not loaded the kernel loads it only after
+    COMPILED_AFTER_STEPS steps of the NumPy loop (its first use costs ~1 s)."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import loop, trials
+    kernel = trials.compiled_kalman_run()
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN - 1) is None
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN) is kernel
+    loaded = object()
+    fresh = lambda: loaded  # noqa: E731  (a kernel not loaded yet: its cache is empty)
+    fresh.cache_info = lambda: type("Info", (), {"currsize": 0})()
+    monkeypatch.setattr(trials, "compiled_kalman_run", fresh)
+    monkeypatch.setattr(loop, "_numpy_kalman_steps", [loop.COMPILED_AFTER_STEPS - 1])
+    assert loop._compiled_kernel_pays(10**6) is None
+    monkeypatch.setattr(loop, "_numpy_kalman_steps", [loop.COMPILED_AFTER_STEPS])
+    assert loop._compiled_kernel_pays(loop.COMPILED_MIN_RUN) is loaded
+
+
+def test_run_filter_trials_take_the_compiled_kernel_once_it_pays(monkeypatch):
+    """Small runs keep the NumPy recursion; a process that has not loaded the kernel loads it only once
+    COMPILED_AFTER_STEPS trial-steps have run by NumPy (its first use costs ~1 s)."""
+    pytest.importorskip("numba")
+    from wasserstein_est.filtering import trials
+    kernel = trials.compiled_kalman_run()
+    assert trials._compiled_kernel_pays(trials.COMPILED_MIN_STEPS - 1) is None
+    assert trials._compiled_kernel_pays(trials.COMPILED_MIN_STEPS) is kernel
+    loaded = object()
+    fresh = lambda: loaded  # noqa: E731  (a kernel not loaded yet: its cache is empty)
+    fresh.cache_info = lambda: type("Info", (), {"currsize": 0})()
+    monkeypatch.setattr(trials, "compiled_kalman_run", fresh)
+    monkeypatch.setattr(trials, "_numpy_trial_steps", [0])
+    assert trials._compiled_kernel_pays(trials.COMPILED_AFTER_STEPS - 1) is None
+    monkeypatch.setattr(trials, "_numpy_trial_steps", [1])
+    assert trials._compiled_kernel_pays(trials.COMPILED_AFTER_STEPS - 1) is loaded

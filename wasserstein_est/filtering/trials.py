@@ -36,20 +36,29 @@ splits a group into the trials with and without one (``_Groups``), and the
 part is computed once per group.  The kernels are those of
 :mod:`wasserstein_est.updates.kalman` (:func:`~wasserstein_est.updates.kalman.covariance_part_batch`):
 closed-form factors and solves, entries-first, for long stacks of small matrices.
+
+Compiled.  With Numba installed, Gaussian trials of at least :data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`
+trial-steps run by one compiled call over the whole run, once its one-time cost pays
+(:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`, :mod:`wasserstein_est.filtering._trials_numba`): the same formulas
+and guards, in the same entries-first layout, without NumPy's per-call cost (~3x the NumPy
+recursion at n = 4, m = 2).  A trial it declines sends the run back to the NumPy recursion above,
+so the results and errors are those documented here (to round-off).
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from .._validation import check_array, check_covariance, check_weights, freeze
 from ..types.gaussian import Gaussian, GaussianMixture, Frozen
 from ..models.dynamics import LinearDynamics
 from ..updates.gsf import FAR_SIGMA, bayes_log_weights, gsf_step
-from ..updates.kalman import (DIFFUSE_RATIO, CovariancePartBatch, covariance_part_batch, kalman_step, mean_part_batch, run_diffuse_head, stack_right)
+from ..updates.kalman import (DIFFUSE_RATIO, FAST_RANGE, CovariancePartBatch, covariance_part_batch, kalman_step,
+                              mean_part_batch, run_diffuse_head, stack_right, whitened_sensor)
 from ..linalg import symmetric_part
 from ..models.measurement import LinearMeasurement
 from .prediction import predict
@@ -651,6 +660,10 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
         if diffuse.any():
             return _run_diffuse_trials(belief, dynamics, meas, Yall, diffuse, update_first)
     n = belief.dim
+    if not mix:
+        compiled = _compiled_kalman_trials(belief, dynamics, meas, Yall, rows, update_first)
+        if compiled is not None:
+            return compiled
     means, covs = np.empty((B, T, n)), np.empty((B, T, n, n))
     lls, measured = np.empty((B, T)), np.empty((B, T), dtype=bool)
     if mix:
@@ -680,13 +693,89 @@ def run_filter_trials(belief, dynamics: LinearDynamics, meas: LinearMeasurement,
     return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured), *extra)
 
 
+#: :func:`~wasserstein_est.run_filter_trials` runs Gaussian trials of at least this many trial-steps (B T) by the
+#: compiled kernel (:func:`~wasserstein_est.filtering.trials.compiled_kalman_run`) once it pays: when it is loaded
+#: in this process already, or once this process has run
+#: :data:`~wasserstein_est.filtering.trials.COMPILED_AFTER_STEPS` trial-steps by the NumPy recursion (this call's
+#: included).
+COMPILED_MIN_STEPS = 20000
+#: The first use of the compiled kernel in a process imports Numba and loads its machine code from Numba's cache
+#: (~1 s here; the very first use after installation compiles it, 20-60 s); the NumPy recursion costs ~1-2.5 us a
+#: trial-step, so this many trial-steps have spent about as much.
+COMPILED_AFTER_STEPS = 400000
+_numpy_trial_steps = [0]  # trial-steps of Gaussian trials run by the NumPy recursion in this process
+
+
+def _compiled_kernel_pays(steps: int):
+    """The compiled kernel if a run of ``steps`` trial-steps should use it (:data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`), else None."""
+    if steps < COMPILED_MIN_STEPS:
+        return None
+    if compiled_kalman_run.cache_info().currsize == 0 and _numpy_trial_steps[0] + steps < COMPILED_AFTER_STEPS:
+        return None
+    return compiled_kalman_run()
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_kalman_run():
+    """The Numba-compiled Kalman recursion over trials (:func:`~wasserstein_est.filtering._trials_numba.kalman_trials_run`), or None.
+
+    None without Numba or with ``WASSERSTEIN_EST_NUMBA=0`` in the environment (as the robust filter's
+    compiled backend, ``updates.robust.frank_wolfe.compiled_kernel``).  Imported on
+    first use, so that ``import wasserstein_est`` does not load Numba.
+    """
+    if os.environ.get("WASSERSTEIN_EST_NUMBA", "1") == "0":
+        return None
+    try:
+        from ._trials_numba import kalman_trials_run
+    except ImportError:
+        return None
+    return kalman_trials_run
+
+
+def _no_records(n: int, m: int) -> tuple:
+    """Empty record arrays for :func:`~wasserstein_est.filtering.trials.compiled_kalman_run` without ``record`` (the dimensions its signature has)."""
+    return (np.empty((0, n, 1)), np.empty((0, n, n, 1)), np.empty((0, n, m, 1)), np.empty((0, m, 1)),
+            np.empty((0, m, m, 1)))
+
+
+def _compiled_kalman_trials(belief: GaussianTrials, dynamics, meas, Yall: np.ndarray, rows: list,
+                            update_first: bool) -> TrialsRun | None:
+    """:func:`~wasserstein_est.run_filter_trials` for Gaussian trials by the compiled kernel, or None (the NumPy recursion then runs).
+
+    None without the kernel, when it does not pay (:data:`~wasserstein_est.filtering.trials.COMPILED_MIN_STEPS`), or when a trial leaves the
+    kernel's range (its guards are the NumPy kernel's; the NumPy recursion then recomputes the run and raises
+    or repairs as documented).  The numbers equal the NumPy recursion's to round-off (the sums run in another
+    order).
+    """
+    B, T, m = Yall.shape
+    run = _compiled_kernel_pays(B * T)
+    if run is None:
+        _numpy_trial_steps[0] += B * T
+        return None
+    n = belief.dim
+    measured = np.stack([r[1] for r in rows])  # (T, B)
+    Yt = np.ascontiguousarray(np.stack([r[0] for r in rows]).transpose(0, 2, 1))  # (T, m, B), zeros where unmeasured
+    means, covs, lls = np.empty((T, n, B)), np.empty((T, n, n, B)), np.empty((T, B))
+    F, Q, C, R, LR = (np.array(a, dtype=float) for a in (dynamics.F, dynamics.Q, meas.C, meas.R, meas.R_factor))
+    with np.errstate(all="ignore"):
+        ok = run(np.array(belief.means.T, order="C"), np.array(belief.covs.transpose(1, 2, 0), order="C"),
+                 F, Q, C, R, LR, Yt, measured, update_first, FAST_RANGE[0], FAST_RANGE[1], means, covs, lls,
+                 False, *_no_records(n, m))
+    if not ok.all():
+        return None
+    means = np.ascontiguousarray(means.transpose(2, 0, 1))
+    covs = np.ascontiguousarray(covs.transpose(3, 0, 1, 2))
+    lls, measured = np.ascontiguousarray(lls.T), np.ascontiguousarray(measured.T)
+    return TrialsRun(freeze(means), freeze(covs), freeze(lls), freeze(lls.sum(axis=1)), freeze(measured))
+
+
 def _diffuse_trials(belief: GaussianTrials, meas: LinearMeasurement) -> np.ndarray:
     """(B,) bool: the trials whose prior starts diffuse (:func:`~wasserstein_est.updates.kalman.diffuse_start`, batched)."""
     try:
         L = np.linalg.cholesky(meas.R)
     except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion (as diffuse_start)
         return np.zeros(belief.n_trials, dtype=bool)
-    Cw = solve_triangular(L, meas.C, lower=True)
+    Cw = whitened_sensor(L, meas.C)
     seen = np.einsum("ij,bjk,ik->bi", Cw, belief.covs, Cw).max(axis=1)
     d = np.diagonal(belief.covs, axis1=-2, axis2=-1)
     top = d.max(axis=1)
