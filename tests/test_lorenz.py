@@ -236,3 +236,71 @@ def test_resume_changes_no_finished_trial(tmp_path, monkeypatch):
     assert calls == [1]
     assert (out / "trials.jsonl").read_bytes().startswith(first)
     assert len((out / "trials.jsonl").read_text().splitlines()) == 2
+
+
+def test_cli_length_errors_name_the_flags(tmp_path, capsys):
+    """--ko 10 with the default burn-in (16) scores nothing: the message names --burn-in and --ko, not burn_in."""
+    out = tmp_path / "none"
+    assert main(["lorenz", "--ko", "10", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    last = L63.with_length(Ko=10).analysis_times()[-1]  # 11 analyses x 25 steps x 0.01 = 2.75
+    assert last == pytest.approx(2.75)
+    assert f"--burn-in 16 (the sakov2012 default) leaves no analysis to score: with --ko 10 the last analysis is " \
+           f"at t = 2.75; pass --burn-in below 2.75" in err
+    assert "burn_in" not in err and not out.exists()
+    assert main(["lorenz", "--ko", "-1", "--out", str(out), "--quiet"]) == 2
+    assert "--ko must be a whole number >= 0" in capsys.readouterr().err
+    assert main(["lorenz", "--ko", "5", "--burn-in", "-1", "--out", str(out), "--quiet"]) == 2
+    assert "--burn-in must be a non-negative time; got -1" in capsys.readouterr().err
+
+
+def test_cli_refusal_names_real_flags(tmp_path, capsys, monkeypatch):
+    """Another N, or TUNED changed since the campaign ran: the refusal names --ensemble-size and the tuned
+    defaults (no flag), never the config fields --ensemble-sizes / --options that the parser does not have."""
+    from wasserstein_est.cli import build_parser
+
+    out, rc = _cli(tmp_path)
+    assert rc == 0
+    capsys.readouterr()
+    argv = ["lorenz", "--ko", "8", "--burn-in", "0.5", "--ensemble-size", "4", "--methods", "enkf,etpf",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--ensemble-size 4,6 (saved) vs 4 (given)" in err
+    flags = {o for a in build_parser()._subparsers._group_actions[0].choices["lorenz"]._actions
+             for o in a.option_strings}
+    assert "--ensemble-size" in flags and "--ensemble-sizes" not in flags and "--options" not in flags
+    assert "--ensemble-sizes" not in err and "--options" not in err
+    changed = {**TUNED["sakov2012"], "etpf": {N: {"rejuvenation": 0.77} for N in TUNED["sakov2012"]["etpf"]}}
+    monkeypatch.setitem(TUNED, "sakov2012", changed)
+    _, rc = _cli(tmp_path)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "the default options per method and N (TUNED in wasserstein_est.experiments.lorenz.settings, changed " \
+           "since that campaign ran) differ for etpf;" in err
+    assert "--options" not in err
+
+
+def test_single_size_figure_draws_the_summary(tmp_path):
+    """With one N, rmse.png is one bar per method at its mean over trials and one dot per trial (the records')."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from wasserstein_est.experiments.lorenz.report import _bars_single_size, summarize
+
+    config = LorenzConfig(methods=("enkf", "etpf"), ensemble_sizes=(5,), Ko=8, burn_in=0.5)
+    records = [run_trial(config, t) for t in range(2)]
+    summary = summarize(records, config)
+    fig, ax = plt.subplots()
+    _bars_single_size(summary, ax)
+    heights = [p.get_height() for p in ax.patches]
+    dots = [list(np.asarray(line.get_ydata(), dtype=float)) for line in ax.lines if len(line.get_ydata())]
+    plt.close(fig)
+    for i, name in enumerate(("enkf", "etpf")):
+        trials = [r["runs"][name]["5"]["rmse_a"] for r in records]
+        assert summary["methods"][name]["rmse_a_trials"]["5"] == trials
+        assert heights[i] == pytest.approx(np.mean(trials), rel=1e-12)
+        assert dots[i] == pytest.approx(trials, rel=1e-12)
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["enkf", "etpf"]

@@ -160,13 +160,36 @@ def _flag_value(value) -> str:
     return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _mismatch_message(exc, resume: bool) -> str:
-    """A :class:`CampaignConfigMismatch` with the differing fields as this command's flags."""
-    flags = "; ".join(f"--{k.replace('_', '-')} {_flag_value(saved)} (saved) vs {_flag_value(given)} (given)"
-                      for k, (saved, given) in exc.differences.items())
+def _field_flag(field: str, args, renames: dict) -> str:
+    """The command-line flag of a configuration field: ``renames``' text, else ``--field-name`` if the command has it."""
+    if field in renames:
+        return renames[field]
+    if field in vars(args):
+        return f"--{field.replace('_', '-')}"
+    return f"the configuration's {field} (no flag sets it)"
+
+
+def _mismatch_message(exc, resume: bool, args, renames: dict | None = None) -> str:
+    """A :class:`CampaignConfigMismatch` with the differing fields as this command's flags.
+
+    ``renames`` maps a configuration field to its flag when the two are spelled
+    differently (``ensemble_sizes`` -> ``--ensemble-size``), or to a description
+    for a field no flag sets (the Lorenz campaign's tuned ``options``); a field
+    holding a dict is named with the keys whose values differ.
+    """
+    renames = renames or {}
+    parts = []
+    for k, (saved, given) in exc.differences.items():
+        flag = _field_flag(k, args, renames)
+        if isinstance(saved, dict) or isinstance(given, dict):
+            keys = sorted({*(saved or {}), *(given or {})}, key=str)
+            changed = [str(key) for key in keys if (saved or {}).get(key) != (given or {}).get(key)]
+            parts.append(f"{flag} differ for {', '.join(changed)}")
+        else:
+            parts.append(f"{flag} {_flag_value(saved)} (saved) vs {_flag_value(given)} (given)")
     verb = "cannot resume" if resume else "refusing to overwrite"
-    return (f"{verb} {exc.path}: it holds a campaign run with other options, {flags}; rerun with its options "
-            "to continue it, choose another --out, or pass --force to discard it")
+    return (f"{verb} {exc.path}: it holds a campaign run with other options, {'; '.join(parts)}; rerun with its "
+            "options to continue it, choose another --out, or pass --force to discard it")
 
 
 class _CampaignProgress:
@@ -252,7 +275,7 @@ class _CampaignProgress:
 
 
 def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *, units_per_trial: int = 1,
-                          unit: str = "trial"):
+                          unit: str = "trial", renames: dict | None = None):
     """Run a campaign for a CLI command; ``(records, None)``, or ``(None, exit code)`` after its one-line message.
 
     Progress (:class:`_CampaignProgress`): a bar on a terminal, one whole line per
@@ -294,7 +317,7 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
         if bar is not None:
             bar.close()
             bar = None
-        print(f"{prog}: {_mismatch_message(exc, args.resume)}", file=sys.stderr)
+        print(f"{prog}: {_mismatch_message(exc, args.resume, args, renames)}", file=sys.stderr)
         return None, 2
     except CampaignError as exc:
         if bar is not None:
@@ -418,6 +441,30 @@ def _parse_sizes(text: str) -> tuple[int, ...]:
     return vals
 
 
+def _lorenz_length_problem(setting, Ko, burn_in) -> str | None:
+    """The message for a --ko / --burn-in that is invalid or leaves no analysis to score, naming the flags; else None."""
+    if Ko is not None and Ko < 0:
+        return f"--ko must be a whole number >= 0 (the last observation's index); got {Ko}"
+    import math
+
+    if burn_in is not None and not (math.isfinite(burn_in) and burn_in >= 0):
+        return f"--burn-in must be a non-negative time; got {burn_in:g}"
+    st = setting.with_length(Ko, burn_in)
+    if st.scored().any():
+        return None
+    given = f"--burn-in {st.burn_in:g}" + ("" if burn_in is not None else f" (the {setting.name} default)")
+    last = st.analysis_times()[-1]
+    return (f"{given} leaves no analysis to score: with --ko {st.Ko} the last analysis is at t = {last:g}; pass "
+            f"--burn-in below {last:g} or a larger --ko")
+
+
+#: LorenzConfig fields spelled otherwise on the command line, or set by no flag.
+LORENZ_FLAGS = {"ensemble_sizes": "--ensemble-size", "Ko": "--ko", "burn_in": "--burn-in",
+                "truth_sha256": "the --truth file's content (SHA-256)",
+                "options": "the default options per method and N (TUNED in wasserstein_est.experiments.lorenz.settings, "
+                "changed since that campaign ran)"}
+
+
 def _cmd_lorenz(args) -> int:
     import hashlib
     import time
@@ -435,16 +482,22 @@ def _cmd_lorenz(args) -> int:
     try:
         methods = _split_list("--methods", args.methods, tuple(METHOD_UPDATES))
         sha = None
+        Ko = args.ko
         if args.truth is not None:
-            load_truth(args.truth, get_setting(args.setting))  # a clear error before anything is written
+            _, yy = load_truth(args.truth, get_setting(args.setting))  # a clear error before anything is written
             with open(args.truth, "rb") as fh:
                 sha = hashlib.sha256(fh.read()).hexdigest()
+            Ko = yy.shape[0] - 1 if Ko is None else Ko
+        problem = _lorenz_length_problem(get_setting(args.setting), Ko, args.burn_in)
+        if problem:
+            return fail(problem)
         config = LorenzConfig(setting=args.setting, methods=tuple(methods), ensemble_sizes=args.ensemble_size,
                               seed=args.seed, truth=args.truth, truth_sha256=sha, Ko=args.ko, burn_in=args.burn_in)
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers)
+    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers,
+                                        renames=LORENZ_FLAGS)
     if records is None:
         return rc
     elapsed = time.perf_counter() - t0

@@ -1,4 +1,9 @@
-"""Summary (``summary.json``), table and figure (``rmse.png``: rmse.a against N per method) of a Lorenz campaign."""
+"""Summary (``summary.json``), table and figure of a Lorenz campaign.
+
+``rmse.png`` draws rmse.a against N per method on log axes; with a single N it draws
+one bar per method instead (its mean over trials, each trial a dot, the value and the
+lost-track count written above the bar), which a log x-axis with one tick cannot show.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ def summarize(records: list[dict], config: LorenzConfig) -> dict:
     """
     methods = {}
     for name in config.methods:
-        entry = {k: {} for k in STATS + ("rmse_a_sd", "rmse_a_min", "rmse_a_max", "lost_track", "failed", "runs")}
+        entry = {k: {} for k in STATS + ("rmse_a_sd", "rmse_a_min", "rmse_a_max", "rmse_a_trials", "lost_track",
+                                         "failed", "runs")}
         for N in config.ensemble_sizes:
             key = str(N)
             runs = [rec["runs"][name][key] for rec in records]
@@ -33,6 +39,7 @@ def summarize(records: list[dict], config: LorenzConfig) -> dict:
             entry["rmse_a_sd"][key] = float(np.std(ok, ddof=1)) if len(ok) > 1 else None
             entry["rmse_a_min"][key] = float(np.min(ok)) if ok else None
             entry["rmse_a_max"][key] = float(np.max(ok)) if ok else None
+            entry["rmse_a_trials"][key] = [r["rmse_a"] for r in runs]  # trial order; None for a failed run
             entry["lost_track"][key] = int(sum(bool(r["lost_track"]) for r in runs))
             entry["failed"][key] = int(sum(r["failure"] is not None for r in runs))
             entry["runs"][key] = len(runs)
@@ -62,11 +69,24 @@ def format_summary(summary: dict) -> str:
 
 
 def figure_rmse(summary: dict, path: Path) -> None:
-    """rmse.a (mean, bar from the smallest to the largest trial) against N per method, log-log; lost-track counts."""
+    """rmse.a per method: against N (log-log) for several N, bars for a single N (module docstring)."""
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
 
     fig, ax = plt.subplots(figsize=(6, 4))
+    if len(summary["ensemble_sizes"]) == 1:
+        _bars_single_size(summary, ax)
+    else:
+        _curves_over_sizes(summary, ax)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _curves_over_sizes(summary: dict, ax) -> None:
+    """rmse.a (mean, bar from the smallest to the largest trial) against N per method, log-log; lost-track counts."""
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
     sizes = summary["ensemble_sizes"]
     k = len(summary["methods"])
     for i, (name, e) in enumerate(summary["methods"].items()):
@@ -94,10 +114,41 @@ def figure_rmse(summary: dict, path: Path) -> None:
     ax.set_xlabel("ensemble size N")
     ax.set_ylabel("rmse.a (mean over trials; bar: min to max)")
     ax.set_title(f"{summary['setting']}: {summary['trials']} trial(s), [k] = runs lost track")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+
+
+def _bars_single_size(summary: dict, ax) -> None:
+    """One bar per method at the one N: the mean over trials, each trial a dot, value and [lost] above."""
+    key = str(summary["ensemble_sizes"][0])
+    names = list(summary["methods"])
+    top = 0.0
+    for i, name in enumerate(names):
+        e = summary["methods"][name]
+        mean = e["rmse_a"][key]
+        color = f"C{i % 10}"
+        trials = [v for v in e.get("rmse_a_trials", {}).get(key, []) if v is not None]
+        if mean is not None:
+            ax.bar(i, mean, width=0.6, color=color, alpha=0.35, edgecolor=color)
+        if trials:
+            offsets = np.linspace(-0.15, 0.15, len(trials)) if len(trials) > 1 else np.zeros(1)
+            ax.plot(i + offsets, trials, "o", color=color, ms=4)
+        lost = e["lost_track"][key]
+        failed = e["failed"][key]
+        label = "failed" if mean is None else f"{mean:.3f}"
+        label += f" [{lost}]" if lost else ""
+        label += f" ({failed} failed)" if failed and mean is not None else ""
+        high = max([mean or 0.0] + trials)
+        top = max(top, high)
+        ax.annotate(label, (i, high), textcoords="offset points", xytext=(0, 4), ha="center", fontsize=9)
+    ax.plot([], [], "o", color="0.4", ms=4, label="one trial")
+    threshold = summary["lost_track_threshold"]
+    if top >= 0.8 * threshold:
+        ax.axhline(threshold, color="grey", lw=0.8, ls=":", label=f"lost track (rmse.a > {threshold:g})")
+    ax.set_xticks(range(len(names)), names)
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylim(0, 1.15 * top if top > 0 else 1.0)
+    ax.set_xlabel("method")
+    ax.set_ylabel("rmse.a (bar: mean over trials)")
+    ax.set_title(f"{summary['setting']}, N = {key}: {summary['trials']} trial(s), [k] = runs lost track")
 
 
 def write_outputs(records: list[dict], config: LorenzConfig, out) -> dict:
