@@ -40,10 +40,14 @@ GRIDS = {
                         {"alpha": 0.5, "rejuvenation": 0.2, "inflation": 1.02, "rotate": True}],
     },
     "sakov2008": {
-        # DAPPER's LETKF suggestion for sakov2008 (N=7: infl 1.04, rot, loc_rad 4); not re-tuned (CPU budget)
-        "enkf": [{"inflation": 1.04, "rotate": True, "radius": 4.0}],
+        # the LETKF and the localized hybrid get the same grid effort: 24 entries each, every entry on the three
+        # tuning truths (Ko = 500, burn-in 5: 400 scored analyses); the LETKF's inflation x radius, the hybrid's
+        # alpha x rejuvenation x radius x inflation (rotate on both, as DAPPER's LETKF suggestion)
+        "enkf": [{"inflation": i, "rotate": True, "radius": r} for r in (3.0, 4.0, 6.0, 8.0)
+                 for i in (1.01, 1.02, 1.03, 1.04, 1.06, 1.08)],
         "etpf": [{"rejuvenation": 0.2, "radius": 4.0}],
-        "hybrid_etpf": [{"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.04, "rotate": True, "radius": 4.0}],
+        "hybrid_etpf": [{"alpha": a, "rejuvenation": h, "inflation": i, "rotate": True, "radius": r}
+                        for a in (0.05, 0.1, 0.2) for h in (0.05, 0.15) for r in (4.0, 6.0) for i in (1.02, 1.04)],
     },
 }
 TUNE_TRIALS = (100, 101, 102)
@@ -52,11 +56,12 @@ SEED = 2012
 
 
 def _key(job) -> str:
-    return json.dumps([job[k] for k in ("stage", "setting", "trial", "family", "method", "N", "options", "Ko")],
-                      sort_keys=True)
+    fields = ("stage", "setting", "trial", "family", "method", "N", "options", "Ko")
+    extra = [job["burn_in"]] if job.get("burn_in") is not None else []  # older runs files have no burn_in
+    return json.dumps([job[k] for k in fields] + extra, sort_keys=True)
 
 
-def _truth(setting_name: str, trial: int, Ko: int, folder: Path):
+def _truth(setting_name: str, trial: int, Ko: int, folder: Path, burn_in: float | None = None):
     from wasserstein_est.experiments.lorenz.experiment import truth_seed
     from wasserstein_est.experiments.lorenz.settings import get_setting
     from wasserstein_est.experiments.lorenz.truth import load_truth, simulate_truth
@@ -69,7 +74,7 @@ def _truth(setting_name: str, trial: int, Ko: int, folder: Path):
         np.savez(tmp, xx=xx, yy=yy)
         os.replace(tmp, path)
     xx, yy = load_truth(path, setting)
-    return setting.with_length(Ko=Ko), xx[:setting.dko * (Ko + 1) + 1], yy[:Ko + 1]
+    return setting.with_length(Ko=Ko, burn_in=burn_in), xx[:setting.dko * (Ko + 1) + 1], yy[:Ko + 1]
 
 
 def run_job(job: dict) -> dict:
@@ -79,7 +84,7 @@ def run_job(job: dict) -> dict:
     from wasserstein_est.experiments.lorenz.experiment import method_seed, run_method
     from wasserstein_est.experiments.lorenz.settings import METHOD_UPDATES
     with threadpool_limits(1):
-        setting, xx, yy = _truth(job["setting"], job["trial"], job["Ko"], Path(job["folder"]))
+        setting, xx, yy = _truth(job["setting"], job["trial"], job["Ko"], Path(job["folder"]), job.get("burn_in"))
         ss = method_seed(SEED, job["trial"], job["family"] + job["method"], job["N"])
         if job["family"] == "ours":
             res = run_method(setting, METHOD_UPDATES[job["method"]], job["options"], job["N"], xx, yy,
@@ -130,6 +135,9 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", default=None, help="comma-separated N (default 10,20,50,100 for L63, 20,40 for L96)")
     p.add_argument("--methods", default=None, help="comma-separated subset of our methods (default: the grid's)")
     p.add_argument("--tune-ko", type=int, default=200, help="Ko of the tuning runs (default 200, the issue's T)")
+    p.add_argument("--tune-burn-in", type=float, default=None,
+                   help="burn-in of the tuning runs in time units (default the setting's; sakov2008's 20 is 400 "
+                   "analyses)")
     p.add_argument("--heldout", default=None, help="comma-separated held-out trials (default 0,1,2,3)")
     p.add_argument("--ko", type=int, default=1000, help="Ko of the held-out runs (default 1000)")
     p.add_argument("--workers", type=int, default=2)
@@ -142,7 +150,11 @@ def main(argv=None) -> int:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "runs.jsonl"
     base = {"setting": args.setting, "folder": str(folder)}
-    tune = [dict(base, stage="tune", trial=t, family="ours", method=m, N=N, options=o, Ko=args.tune_ko)
+    if args.tune_burn_in is not None:
+        base_tune = dict(base, burn_in=args.tune_burn_in)
+    else:
+        base_tune = base
+    tune = [dict(base_tune, stage="tune", trial=t, family="ours", method=m, N=N, options=o, Ko=args.tune_ko)
             for N in sizes for m in methods if len(grid[m]) > 1 for o in grid[m] for t in TUNE_TRIALS]
     done = _execute(tune, path, args.workers)
     chosen = {}
@@ -151,7 +163,7 @@ def main(argv=None) -> int:
             if len(grid[m]) == 1:
                 chosen[m, N] = grid[m][0]
                 continue
-            scores = [(_score([done[_key(dict(base, stage="tune", trial=t, family="ours", method=m, N=N, options=o,
+            scores = [(_score([done[_key(dict(base_tune, stage="tune", trial=t, family="ours", method=m, N=N, options=o,
                                                 Ko=args.tune_ko))]["rmse_a"] for t in TUNE_TRIALS]), i)
                       for i, o in enumerate(grid[m])]
             chosen[m, N] = grid[m][min(scores)[1]]

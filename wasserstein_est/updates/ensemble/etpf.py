@@ -237,13 +237,13 @@ def _localized(prior: Ensemble, X: np.ndarray, Dw: np.ndarray, loc: Localization
     local_ll = -0.5 * (Dw**2) @ loc.obs_taper.T  # (N, n): sum_k rho_lk d_jk^2
     diff2 = (X[:, None, :] - X[None, :, :]) ** 2  # (N, N, n)
     costs = diff2 @ loc.state_taper  # (N, N, n): sum_s rho_ls (x_is - x_js)^2 (state_taper symmetric)
+    lw = logw0[:, None] + local_ll
+    W = np.exp(lw - logsumexp(lw, axis=0))  # (N, n): the local weights, one logsumexp for all variables
+    W /= W.sum(axis=0)
     Xa = np.empty_like(X)
     status = "ok"
     for l in range(n):
-        lw = logw0 + local_ll[:, l]
-        w = np.exp(lw - logsumexp(lw))
-        w /= w.sum()
-        T, st = coupling(w, costs[:, :, l], method, epsilon)
+        T, st = coupling(W[:, l], costs[:, :, l], method, epsilon)
         if T is None:
             raise ValueError(f"the localized ETPF coupling failed at variable {l} ({st}); use method='exact'")
         if st != "ok":
