@@ -7,8 +7,13 @@ BLAS pinned to one thread.  The options are the tuned table's
 (``wasserstein_est.experiments.lorenz.settings.TUNED``), the same for both.  The check:
 our mean rmse.a is within sampling error of DAPPER's, |diff| <= 3 sqrt(sd_D^2 + sd_ours^2) / sqrt(seeds).
 
+With ``--etpf``, our ETPF (exact coupling, TUNED options) runs on the same truth and seeds
+right after each DAPPER PartFilt run, for the speed target "a whole L63 run no slower than
+DAPPER's PartFilt at the same N" (its rmse.a is another filter's: no agreement check).
+
     python benchmarks/bench_lorenz_dapper.py                        # sakov2012, N = 10 and 100
     python benchmarks/bench_lorenz_dapper.py --setting sakov2008 --sizes 20
+    python benchmarks/bench_lorenz_dapper.py --sizes 20,100,500 --seeds 2 --etpf
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ def main(argv=None) -> int:
     p.add_argument("--ko", type=int, default=1000, help="last observation index (default 1000, DAPPER's)")
     p.add_argument("--burn-in", type=float, default=None, help="default the setting's (16 / 20)")
     p.add_argument("--truth-seed", type=int, default=3000)
+    p.add_argument("--etpf", action="store_true", help="also time our ETPF against DAPPER's PartFilt")
     args = p.parse_args(argv)
     warm_imports()
     setting = get_setting(args.setting).with_length(Ko=args.ko, burn_in=args.burn_in)
@@ -73,6 +79,10 @@ def main(argv=None) -> int:
                     d = dapper_run(setting, method, N, opts, xx, yy, int(ss.generate_state(1)[0]))
                     o = run_method(setting, method, opts, N, xx, yy, np.random.default_rng(ss))
                     results.setdefault((method, N), []).append((d, o))
+                    if method == "pf" and args.etpf:
+                        eo = run_method(setting, "etpf", default_options(args.setting, "etpf", N), N, xx, yy,
+                                        np.random.default_rng(method_seed(args.truth_seed, s, "etpf", N)))
+                        results.setdefault(("etpf", N), []).append((d, eo))
     rows = []
     for (method, N), pairs in results.items():
         d = np.array([np.inf if a["rmse_a"] is None else a["rmse_a"] for a, _ in pairs])
@@ -82,13 +92,16 @@ def main(argv=None) -> int:
         sd_d, sd_o = (np.std(d, ddof=1), np.std(o, ddof=1)) if len(d) > 1 else (0.0, 0.0)
         tol = 3 * np.sqrt(sd_d**2 + sd_o**2) / np.sqrt(len(d))
         agree = bool(np.all(np.isfinite(d)) and np.all(np.isfinite(o)) and abs(d.mean() - o.mean()) <= tol)
+        check = "yes" if agree else f"NO (tol {tol:.3f})"
         td = np.median([a["seconds"] for a, _ in pairs])
         to = np.median([b["seconds"] for _, b in pairs])
         ratio = np.median([b["seconds"] / a["seconds"] for a, b in pairs])
         name = {"enkf": "LETKF" if "radius" in default_options(args.setting, method, N) else "EnKF-Sqrt",
-                "pf": "PartFilt"}[method]
+                "pf": "PartFilt", "etpf": "our ETPF vs DAPPER PartFilt"}[method]
+        if method == "etpf":
+            check = "n/a (other filters)"
         rows.append([name, N, f"{d.mean():.3f} +- {sd_d:.3f}", f"{o.mean():.3f} +- {sd_o:.3f}",
-                     "yes" if agree else f"NO (tol {tol:.3f})", f"{dv:.3f}", f"{ov:.3f}", f"{td:.1f}", f"{to:.1f}",
+                     check, f"{dv:.3f}", f"{ov:.3f}", f"{td:.1f}", f"{to:.1f}",
                      f"{ratio:.2f}"])
     print_table(["method", "N", "DAPPER rmse.a", "ours rmse.a", "within sampling error", "DAPPER rmv.a",
                  "ours rmv.a", "DAPPER s/run", "ours s/run", "time ours/DAPPER"], rows)

@@ -183,6 +183,29 @@ def test_localization_with_an_unbounded_radius_is_the_global_etpf():
     np.testing.assert_allclose(local.posterior.members, glob.posterior.members, atol=1e-10)
 
 
+def test_localized_etpf_equals_a_brute_force_per_variable_lp():
+    """A finite radius on a ring: each variable's column equals N T_l^T x_l with T_l the HiGHS optimum of the
+    LP whose weights and cost are built by hand, loop by loop, from the Gaspari-Cohn taper (Cheng-Reich 2015)."""
+    N, n = 9, 6
+    X = cloud(N, n, 21)
+    R = np.diag([0.5, 0.8, 0.6, 0.7, 0.9, 0.4])
+    meas = we.LinearMeasurement(np.eye(n), R)
+    y = np.linspace(-0.6, 0.5, n)
+    loc = we.Localization(1.2, np.arange(n), np.arange(n), domain=(n,))
+    step = we.etpf_update(we.Ensemble(X), meas, y, localization=loc)
+    for l in range(n):
+        logw = np.zeros(N)
+        M = np.zeros((N, N))
+        for k in range(n):
+            ring = min(abs(l - k), n - abs(l - k))
+            rho = float(we.gaspari_cohn(ring, 1.2))
+            logw -= 0.5 * rho * (y[k] - X[:, k]) ** 2 / R[k, k]
+            M += rho * (X[:, None, k] - X[None, :, k]) ** 2
+        w = np.exp(logw - logw.max())
+        T, _ = highs_coupling(w / w.sum(), M / M.max())
+        np.testing.assert_allclose(step.posterior.members[:, l], N * T.T @ X[:, l], atol=1e-8)
+
+
 def test_rejuvenation_keeps_the_mean_and_adds_the_forecast_spread():
     X = cloud(200, 2, 12)
     meas = we.LinearMeasurement([[1.0, 0.0]], [[1e6]])  # uninformative: weights ~ uniform, T ~ I / N
