@@ -10,7 +10,7 @@ from scipy.stats import multivariate_normal
 import wasserstein_est as we
 from wasserstein_est.updates.ensemble.etpf import exact_coupling, sinkhorn_coupling, squared_distances
 from wasserstein_est.updates.ensemble.hybrid import _log_c
-from wasserstein_est.updates.ensemble.pf import systematic_resample
+from wasserstein_est.updates.ensemble.pf import jitter_factor, scott_bandwidth, systematic_resample, weighted_spread
 
 
 def cloud(N=30, n=3, seed=0, scale=1.0):
@@ -318,6 +318,40 @@ def test_systematic_resampling_keeps_each_member_floor_or_ceil_of_n_w_times():
     counts = np.bincount(idx, minlength=50)
     assert np.all(counts >= np.floor(50 * w)) and np.all(counts <= np.ceil(50 * w))
     assert np.all(np.diff(idx) >= 0)
+
+
+@pytest.mark.parametrize("degenerate", [False, True])
+def test_pf_pieces_equal_dappers_partfilt(degenerate, monkeypatch):
+    """Our PF analysis is DAPPER's PartFilt step by step (dapper.da_methods.particle): the weights (reweight),
+    the systematic indices for the same uniform draw (_resample 'Sys'), the duplicates jittered
+    (mask_unique_of_sorted) and the jitter covariance reg^2 h^2 P_w (C12^T C12 of raw_C12 * reg * auto_bandw),
+    also for degenerate weights, where both fall back to the unweighted covariance about the unweighted mean."""
+    pa = pytest.importorskip("dapper.da_methods.particle")
+    N, reg = 20, 2.4
+    X = cloud(N, 3, 31, scale=3.0)
+    meas = we.LinearMeasurement(np.eye(3), 2.0 * np.eye(3))
+    y = X[4] if degenerate else np.array([0.4, -0.2, 0.3])
+    if degenerate:
+        meas = we.LinearMeasurement(np.eye(3), 1e-4 * np.eye(3))  # one member takes all the weight
+    step = we.pf_update(we.Ensemble(X), meas, y, threshold=0.0)
+    innovs = (y - X) / np.sqrt(np.diag(meas.R))
+    w_d = pa.reweight(np.full(N, 1 / N), innovs=innovs)
+    np.testing.assert_allclose(step.weights, w_d, rtol=1e-10, atol=1e-300)
+    assert (w_d.max() > 1 - 1e-10) == degenerate
+    C12 = reg * pa.auto_bandw(N, 3) * pa.raw_C12(X, w_d)
+    assert scott_bandwidth(N, 3) == pa.auto_bandw(N, 3)
+    np.testing.assert_allclose((reg * scott_bandwidth(N, 3)) ** 2 * weighted_spread(X, step.weights), C12.T @ C12,
+                               rtol=1e-10)
+    L = jitter_factor(X, step.weights, reg)
+    np.testing.assert_allclose(L @ L.T, C12.T @ C12, rtol=1e-10, atol=1e-12)
+    gen = np.random.default_rng(32)
+    U = np.random.default_rng(32).random()  # the draw systematic_resample takes from gen
+    monkeypatch.setattr(pa, "rng", type("Draw", (), {"random": lambda self: U})())  # DAPPER's U = rng.random()
+    ours = systematic_resample(step.weights, gen)
+    theirs = pa._resample(w_d, "Sys", N, N)
+    np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_array_equal((ours == np.roll(ours, 1)) | (ours == np.roll(ours, -1)),
+                                  pa.mask_unique_of_sorted(theirs))
 
 
 def test_pf_without_resampling_carries_the_bayes_weights():

@@ -8,7 +8,10 @@ or below, the members are resampled systematically (one uniform draw,
 :math:`\mathcal N(0, (\text{reg}\, h_N)^2 P_w)`, with :math:`P_w` the weighted covariance
 before resampling and Scott's bandwidth :math:`h_N = N^{-1/(n+4)}` (regularization,
 Doucet et al. 2001, sec. 12.2.2); the weights are then uniform.  Otherwise the weighted
-ensemble is carried on.
+ensemble is carried on.  With degenerate weights (one member holding all but
+:math:`10^{-10}`), :math:`P_w` is the unweighted covariance about the unweighted mean, as
+DAPPER's ``raw_C12``: an earlier version took it about the weighted mean (that member),
+which jittered a collapsed ensemble by its second moment about one member.
 """
 
 from __future__ import annotations
@@ -33,6 +36,29 @@ def systematic_resample(w: np.ndarray, gen: np.random.Generator) -> np.ndarray:
 def scott_bandwidth(N: int, n: int) -> float:
     """Scott's rule of thumb :math:`N^{-1/(n+4)}` for a Gaussian kernel in n dimensions."""
     return N ** (-1.0 / (n + 4))
+
+
+def weighted_spread(X: np.ndarray, w: np.ndarray) -> np.ndarray:
+    r"""The unbiased weighted covariance :math:`P_w` of members X (N, n) with weights w (DAPPER's ``raw_C12``).
+
+    .. math::
+
+        P_w = \frac{\sum_j w_j (x_j - \bar x_w)(x_j - \bar x_w)^T}{1 - \sum_j w_j^2},
+        \qquad \bar x_w = \sum_j w_j x_j,
+
+    with uniform weights in place of degenerate ones (:math:`\max_j w_j \ge 1 - 10^{-10}`),
+    in the mean as well as in the sum, as DAPPER's ``raw_C12`` does.
+    """
+    N = X.shape[0]
+    wu = w if w.max() < 1 - 1e-10 else np.full(N, 1.0 / N)
+    A = X - wu @ X
+    return (A.T * wu) @ A / (1.0 - float(wu @ wu))
+
+
+def jitter_factor(X: np.ndarray, w: np.ndarray, reg: float) -> np.ndarray:
+    r"""L with :math:`L L^T = (\text{reg}\, h_N)^2 P_w` (:func:`weighted_spread`, :func:`scott_bandwidth`)."""
+    N, n = X.shape
+    return reg * scott_bandwidth(N, n) * psd_factor(weighted_spread(X, w))
 
 
 def pf_update(prior: Ensemble, meas, y, *, threshold: float = 1.0, regularization: float = 0.0,
@@ -80,11 +106,7 @@ def pf_update(prior: Ensemble, meas, y, *, threshold: float = 1.0, regularizatio
         return EnsembleStep(Ensemble._wrap(X.copy(), w), log_evidence, n_eff, status, weights=w)
     gen = generator(rng)
     if reg > 0:
-        mu = w @ X
-        Aw = X - mu
-        wu = w if w.max() < 1 - 1e-10 else np.full(N, 1.0 / N)  # degenerate weights: unweighted spread
-        Pw = (Aw.T * wu) @ Aw / (1.0 - float(wu @ wu))
-        root = reg * scott_bandwidth(N, n) * psd_factor(Pw)
+        root = jitter_factor(X, w, reg)
     idx = systematic_resample(w, gen)
     Xa = X[idx]
     if reg > 0:
