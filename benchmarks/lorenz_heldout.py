@@ -42,15 +42,34 @@ GRIDS = {
     "sakov2008": {
         # the LETKF and the localized hybrid get the same grid effort: 24 entries each, every entry on the three
         # tuning truths (Ko = 500, burn-in 5: 400 scored analyses); the LETKF's inflation x radius, the hybrid's
-        # alpha x rejuvenation x radius x inflation (rotate on both, as DAPPER's LETKF suggestion)
-        "enkf": [{"inflation": i, "rotate": True, "radius": r} for r in (3.0, 4.0, 6.0, 8.0)
+        # alpha x rejuvenation x radius x inflation (rotate on both, as DAPPER's LETKF suggestion).  A first grid
+        # (radius 3-8 / 4-6, hybrid inflation 1.02-1.04) had both optima on its edge (largest radius; the hybrid's
+        # largest inflation, its 1.02 lost track): both grids moved outwards, to 24 entries each.
+        "enkf": [{"inflation": i, "rotate": True, "radius": r} for r in (4.0, 6.0, 8.0, 12.0)
                  for i in (1.01, 1.02, 1.03, 1.04, 1.06, 1.08)],
         "etpf": [{"rejuvenation": 0.2, "radius": 4.0}],
         "hybrid_etpf": [{"alpha": a, "rejuvenation": h, "inflation": i, "rotate": True, "radius": r}
-                        for a in (0.05, 0.1, 0.2) for h in (0.05, 0.15) for r in (4.0, 6.0) for i in (1.02, 1.04)],
+                        for a in (0.05, 0.1, 0.2) for h in (0.05, 0.15) for r in (6.0, 8.0) for i in (1.04, 1.06)],
+    },
+}
+#: Grids for one N in place of the setting's (CPU budget): sakov2008 at N = 40 gets 12 entries per method, both
+#: placed around the N = 20 optima (LETKF radius 12 / inflation 1.01-1.02; hybrid alpha 0.05 / radius 8 /
+#: inflation 1.04, larger alpha lost track) and reaching out to an unlocalized radius 20.
+GRIDS_AT = {
+    ("sakov2008", 40): {
+        "enkf": [{"inflation": i, "rotate": True, "radius": r} for r in (8.0, 12.0, 20.0)
+                 for i in (1.01, 1.02, 1.03, 1.04)],
+        "etpf": [{"rejuvenation": 0.2, "radius": 4.0}],
+        "hybrid_etpf": [{"alpha": a, "rejuvenation": 0.05, "inflation": i, "rotate": True, "radius": r}
+                        for a in (0.02, 0.05) for r in (8.0, 12.0, 20.0) for i in (1.02, 1.04)],
     },
 }
 TUNE_TRIALS = (100, 101, 102)
+
+
+def grid_of(setting: str, N: int) -> dict:
+    """The tuning grid of ``setting`` at ensemble size N (GRIDS_AT's if it has one)."""
+    return GRIDS_AT.get((setting, N), GRIDS[setting])
 HELDOUT_TRIALS = (0, 1, 2, 3)
 SEED = 2012
 
@@ -143,8 +162,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="results/lorenz_heldout")
     args = p.parse_args(argv)
-    grid = GRIDS[args.setting]
-    methods = list(grid) if args.methods is None else args.methods.split(",")
+    methods = list(GRIDS[args.setting]) if args.methods is None else args.methods.split(",")
     sizes = [int(s) for s in (args.sizes or ("10,20,50,100" if args.setting == "sakov2012" else "20,40")).split(",")]
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -155,11 +173,13 @@ def main(argv=None) -> int:
     else:
         base_tune = base
     tune = [dict(base_tune, stage="tune", trial=t, family="ours", method=m, N=N, options=o, Ko=args.tune_ko)
-            for N in sizes for m in methods if len(grid[m]) > 1 for o in grid[m] for t in TUNE_TRIALS]
+            for N in sizes for m in methods if len(grid_of(args.setting, N)[m]) > 1 for o in grid_of(args.setting, N)[m]
+            for t in TUNE_TRIALS]
     done = _execute(tune, path, args.workers)
     chosen = {}
     for m in methods:
         for N in sizes:
+            grid = grid_of(args.setting, N)
             if len(grid[m]) == 1:
                 chosen[m, N] = grid[m][0]
                 continue

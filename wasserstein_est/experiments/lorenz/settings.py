@@ -154,14 +154,16 @@ TUNED = {
                         50: {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True},
                         100: {"alpha": 0.3, "rejuvenation": 0.1, "inflation": 1.02, "rotate": True}},
     },
-    # sakov2008: the LETKF at DAPPER's suggestion (LETKF(N=7, infl=1.04, rot=True, loc_rad=4)); the localized
-    # ETPF and hybrid by hand, not tuned (CPU budget); the PF is not expected to track at these N.
+    # sakov2008: the LETKF and the localized hybrid chosen from grids of equal size (24 entries each at N = 20,
+    # 12 at N = 40) on tuning truths 100-102 (Ko = 500, burn-in 5) by benchmarks/lorenz_heldout.py; the localized
+    # ETPF alone by hand (it loses track); the PF is not expected to track at these N.
     "sakov2008": {
-        "enkf": {N: {"inflation": 1.04, "rotate": True, "radius": 4.0} for N in (20, 40)},
+        "enkf": {20: {"inflation": 1.01, "rotate": True, "radius": 12.0},
+                 40: {"inflation": 1.01, "rotate": True, "radius": 20.0}},
         "pf": {N: {"threshold": 0.5, "regularization": 1.0} for N in (20, 40)},
         "etpf": {N: {"rejuvenation": 0.2, "radius": 4.0} for N in (20, 40)},
-        "hybrid_etpf": {N: {"alpha": 0.1, "rejuvenation": 0.1, "inflation": 1.04, "rotate": True, "radius": 4.0}
-                        for N in (20, 40)},
+        "hybrid_etpf": {20: {"alpha": 0.05, "rejuvenation": 0.05, "inflation": 1.04, "rotate": True, "radius": 8.0},
+                        40: {"alpha": 0.02, "rejuvenation": 0.05, "inflation": 1.02, "rotate": True, "radius": 20.0}},
     },
 }
 
