@@ -10,7 +10,7 @@ from scipy.stats import multivariate_normal
 import wasserstein_est as we
 from wasserstein_est.updates.ensemble.etpf import exact_coupling, sinkhorn_coupling, squared_distances
 from wasserstein_est.updates.ensemble.hybrid import _log_c
-from wasserstein_est.updates.ensemble.pf import systematic_resample
+from wasserstein_est.updates.ensemble.pf import jitter_factor, scott_bandwidth, systematic_resample, weighted_spread
 
 
 def cloud(N=30, n=3, seed=0, scale=1.0):
@@ -183,6 +183,29 @@ def test_localization_with_an_unbounded_radius_is_the_global_etpf():
     np.testing.assert_allclose(local.posterior.members, glob.posterior.members, atol=1e-10)
 
 
+def test_localized_etpf_equals_a_brute_force_per_variable_lp():
+    """A finite radius on a ring: each variable's column equals N T_l^T x_l with T_l the HiGHS optimum of the
+    LP whose weights and cost are built by hand, loop by loop, from the Gaspari-Cohn taper (Cheng-Reich 2015)."""
+    N, n = 9, 6
+    X = cloud(N, n, 21)
+    R = np.diag([0.5, 0.8, 0.6, 0.7, 0.9, 0.4])
+    meas = we.LinearMeasurement(np.eye(n), R)
+    y = np.linspace(-0.6, 0.5, n)
+    loc = we.Localization(1.2, np.arange(n), np.arange(n), domain=(n,))
+    step = we.etpf_update(we.Ensemble(X), meas, y, localization=loc)
+    for l in range(n):
+        logw = np.zeros(N)
+        M = np.zeros((N, N))
+        for k in range(n):
+            ring = min(abs(l - k), n - abs(l - k))
+            rho = float(we.gaspari_cohn(ring, 1.2))
+            logw -= 0.5 * rho * (y[k] - X[:, k]) ** 2 / R[k, k]
+            M += rho * (X[:, None, k] - X[None, :, k]) ** 2
+        w = np.exp(logw - logw.max())
+        T, _ = highs_coupling(w / w.sum(), M / M.max())
+        np.testing.assert_allclose(step.posterior.members[:, l], N * T.T @ X[:, l], atol=1e-8)
+
+
 def test_rejuvenation_keeps_the_mean_and_adds_the_forecast_spread():
     X = cloud(200, 2, 12)
     meas = we.LinearMeasurement([[1.0, 0.0]], [[1e6]])  # uninformative: weights ~ uniform, T ~ I / N
@@ -295,6 +318,40 @@ def test_systematic_resampling_keeps_each_member_floor_or_ceil_of_n_w_times():
     counts = np.bincount(idx, minlength=50)
     assert np.all(counts >= np.floor(50 * w)) and np.all(counts <= np.ceil(50 * w))
     assert np.all(np.diff(idx) >= 0)
+
+
+@pytest.mark.parametrize("degenerate", [False, True])
+def test_pf_pieces_equal_dappers_partfilt(degenerate, monkeypatch):
+    """Our PF analysis is DAPPER's PartFilt step by step (dapper.da_methods.particle): the weights (reweight),
+    the systematic indices for the same uniform draw (_resample 'Sys'), the duplicates jittered
+    (mask_unique_of_sorted) and the jitter covariance reg^2 h^2 P_w (C12^T C12 of raw_C12 * reg * auto_bandw),
+    also for degenerate weights, where both fall back to the unweighted covariance about the unweighted mean."""
+    pa = pytest.importorskip("dapper.da_methods.particle")
+    N, reg = 20, 2.4
+    X = cloud(N, 3, 31, scale=3.0)
+    meas = we.LinearMeasurement(np.eye(3), 2.0 * np.eye(3))
+    y = X[4] if degenerate else np.array([0.4, -0.2, 0.3])
+    if degenerate:
+        meas = we.LinearMeasurement(np.eye(3), 1e-4 * np.eye(3))  # one member takes all the weight
+    step = we.pf_update(we.Ensemble(X), meas, y, threshold=0.0)
+    innovs = (y - X) / np.sqrt(np.diag(meas.R))
+    w_d = pa.reweight(np.full(N, 1 / N), innovs=innovs)
+    np.testing.assert_allclose(step.weights, w_d, rtol=1e-10, atol=1e-300)
+    assert (w_d.max() > 1 - 1e-10) == degenerate
+    C12 = reg * pa.auto_bandw(N, 3) * pa.raw_C12(X, w_d)
+    assert scott_bandwidth(N, 3) == pa.auto_bandw(N, 3)
+    np.testing.assert_allclose((reg * scott_bandwidth(N, 3)) ** 2 * weighted_spread(X, step.weights), C12.T @ C12,
+                               rtol=1e-10)
+    L = jitter_factor(X, step.weights, reg)
+    np.testing.assert_allclose(L @ L.T, C12.T @ C12, rtol=1e-10, atol=1e-12)
+    gen = np.random.default_rng(32)
+    U = np.random.default_rng(32).random()  # the draw systematic_resample takes from gen
+    monkeypatch.setattr(pa, "rng", type("Draw", (), {"random": lambda self: U})())  # DAPPER's U = rng.random()
+    ours = systematic_resample(step.weights, gen)
+    theirs = pa._resample(w_d, "Sys", N, N)
+    np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_array_equal((ours == np.roll(ours, 1)) | (ours == np.roll(ours, -1)),
+                                  pa.mask_unique_of_sorted(theirs))
 
 
 def test_pf_without_resampling_carries_the_bayes_weights():
