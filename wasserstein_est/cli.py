@@ -85,7 +85,9 @@ def _cmd_compare(args) -> int:
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(problems) + len(robust), desc="problems", file=sys.stderr, leave=False)
+        # a bar on a terminal only: piped or logged, its carriage returns would share lines with the table
+        bar = tqdm(total=len(problems) + len(robust), desc="problems", file=sys.stderr, leave=False,
+                   disable=not sys.stderr.isatty())
         progress = lambda _p: bar.update(1)  # noqa: E731
     try:
         rows = compare(problems, cvxpy_solvers=solvers, ngsf_methods=methods, progress=progress) if problems else []
@@ -160,13 +162,36 @@ def _flag_value(value) -> str:
     return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _mismatch_message(exc, resume: bool) -> str:
-    """A :class:`CampaignConfigMismatch` with the differing fields as this command's flags."""
-    flags = "; ".join(f"--{k.replace('_', '-')} {_flag_value(saved)} (saved) vs {_flag_value(given)} (given)"
-                      for k, (saved, given) in exc.differences.items())
+def _field_flag(field: str, args, renames: dict) -> str:
+    """The command-line flag of a configuration field: ``renames``' text, else ``--field-name`` if the command has it."""
+    if field in renames:
+        return renames[field]
+    if field in vars(args):
+        return f"--{field.replace('_', '-')}"
+    return f"the configuration's {field} (no flag sets it)"
+
+
+def _mismatch_message(exc, resume: bool, args, renames: dict | None = None) -> str:
+    """A :class:`CampaignConfigMismatch` with the differing fields as this command's flags.
+
+    ``renames`` maps a configuration field to its flag when the two are spelled
+    differently (``ensemble_sizes`` -> ``--ensemble-size``), or to a description
+    for a field no flag sets (the Lorenz campaign's tuned ``options``); a field
+    holding a dict is named with the keys whose values differ.
+    """
+    renames = renames or {}
+    parts = []
+    for k, (saved, given) in exc.differences.items():
+        flag = _field_flag(k, args, renames)
+        if isinstance(saved, dict) or isinstance(given, dict):
+            keys = sorted({*(saved or {}), *(given or {})}, key=str)
+            changed = [str(key) for key in keys if (saved or {}).get(key) != (given or {}).get(key)]
+            parts.append(f"{flag} differ for {', '.join(changed)}")
+        else:
+            parts.append(f"{flag} {_flag_value(saved)} (saved) vs {_flag_value(given)} (given)")
     verb = "cannot resume" if resume else "refusing to overwrite"
-    return (f"{verb} {exc.path}: it holds a campaign run with other options, {flags}; rerun with its options "
-            "to continue it, choose another --out, or pass --force to discard it")
+    return (f"{verb} {exc.path}: it holds a campaign run with other options, {'; '.join(parts)}; rerun with its "
+            "options to continue it, choose another --out, or pass --force to discard it")
 
 
 class _CampaignProgress:
@@ -174,9 +199,13 @@ class _CampaignProgress:
 
     On a terminal, a tqdm bar over the units (its ETA from the rate so far) with the
     trials as postfix; in a log file, one whole line per change
-    (``settings 5/24, trials 1/6 done, about 3.2 min left``), never a bar sharing a line
-    with the table.  ``units_per_trial`` = 1 counts trials only.
+    (``settings 5/24, trials 1/6 done, about 3.2 min left``), at most one every
+    :attr:`LOG_INTERVAL` seconds (the first and the last always), never a bar sharing a
+    line with the table.  ``units_per_trial`` = 1 counts trials only.
     """
+
+    #: Seconds between two progress lines in a log file (a 100-trial robust run wrote 516 lines).
+    LOG_INTERVAL = 5.0
 
     def __init__(self, prog: str, trials: int, units_per_trial: int, unit: str, tty: bool):
         import threading
@@ -190,6 +219,7 @@ class _CampaignProgress:
         self.resumed = None  # trials found finished at the start
         self.t0 = None
         self.shown = None
+        self.shown_at = None
         self.bar = None
 
     @property
@@ -237,7 +267,11 @@ class _CampaignProgress:
             return
         if (n, self.done_trials) == self.shown:
             return
-        self.shown = (n, self.done_trials)
+        now, last = self.clock(), (self.shown_at if self.shown is not None else None)
+        final = n >= self.total and self.done_trials >= self.trials
+        if last is not None and not final and now - last < self.LOG_INTERVAL:
+            return
+        self.shown, self.shown_at = (n, self.done_trials), now
         what = (f"trials done {self.done_trials}/{self.trials}" if self.upt == 1 else
                 f"{self.unit}s done {n}/{self.total}, trials done {self.done_trials}/{self.trials}")
         print(f"{self.prog}: {what}{self._eta(n)}", file=sys.stderr, flush=True)
@@ -252,7 +286,7 @@ class _CampaignProgress:
 
 
 def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *, units_per_trial: int = 1,
-                          unit: str = "trial"):
+                          unit: str = "trial", renames: dict | None = None):
     """Run a campaign for a CLI command; ``(records, None)``, or ``(None, exit code)`` after its one-line message.
 
     Progress (:class:`_CampaignProgress`): a bar on a terminal, one whole line per
@@ -280,7 +314,7 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
                 rest = total - done
                 notify(f"{args.out} holds this campaign (the same options): {done} of {total} trial(s) done; "
                        + (f"running the {rest} missing" if rest else "nothing to run, its summary follows"))
-        if not args.quiet:
+        if not args.quiet and not (started[0] == total and not args.force):  # a finished campaign: said above
             shown.trial_done(done, total)
 
     work = None if args.quiet or units_per_trial == 1 else shown.work
@@ -294,7 +328,7 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
         if bar is not None:
             bar.close()
             bar = None
-        print(f"{prog}: {_mismatch_message(exc, args.resume)}", file=sys.stderr)
+        print(f"{prog}: {_mismatch_message(exc, args.resume, args, renames)}", file=sys.stderr)
         return None, 2
     except CampaignError as exc:
         if bar is not None:
@@ -313,6 +347,16 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
         if bar is not None:
             bar.close()
     return records, None
+
+
+def _documented_campaign_hint(config, trials: int) -> str | None:
+    """The pointer to the 100-trial campaign, for a shorter run of the paper's setting (any seed); else None."""
+    from .experiments.duffing.experiment import DuffingConfig
+
+    if trials >= README_TRIALS or config != DuffingConfig(seed=config.seed):
+        return None
+    return (f"(this is {trials} trial(s); the documented campaign (docs/duffing.md) is {README_TRIALS}: "
+            f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
 
 
 def _cmd_duffing(args) -> int:
@@ -344,9 +388,8 @@ def _cmd_duffing(args) -> int:
         return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
                     f"(the trials are kept in {args.out}/trials.jsonl)")
     print(format_summary(summary))
-    if args.trials < README_TRIALS:
-        print(f"(this is {args.trials} trial(s); the documented campaign (docs/duffing.md) is {README_TRIALS}: "
-              f"wasserstein-est duffing --trials {README_TRIALS} --out results/duffing_{README_TRIALS})")
+    if hint := _documented_campaign_hint(config, args.trials):
+        print(hint)
     print(f"results in {args.out}: config.json, trials.jsonl, metrics.csv, summary.json, README.md, "
           f"{', '.join(FIGURES)}")
     return 0
@@ -418,6 +461,30 @@ def _parse_sizes(text: str) -> tuple[int, ...]:
     return vals
 
 
+def _lorenz_length_problem(setting, Ko, burn_in) -> str | None:
+    """The message for a --ko / --burn-in that is invalid or leaves no analysis to score, naming the flags; else None."""
+    if Ko is not None and Ko < 0:
+        return f"--ko must be a whole number >= 0 (the last observation's index); got {Ko}"
+    import math
+
+    if burn_in is not None and not (math.isfinite(burn_in) and burn_in >= 0):
+        return f"--burn-in must be a non-negative time; got {burn_in:g}"
+    st = setting.with_length(Ko, burn_in)
+    if st.scored().any():
+        return None
+    given = f"--burn-in {st.burn_in:g}" + ("" if burn_in is not None else f" (the {setting.name} default)")
+    last = st.analysis_times()[-1]
+    return (f"{given} leaves no analysis to score: with --ko {st.Ko} the last analysis is at t = {last:g}; pass "
+            f"--burn-in below {last:g} or a larger --ko")
+
+
+#: LorenzConfig fields spelled otherwise on the command line, or set by no flag.
+LORENZ_FLAGS = {"ensemble_sizes": "--ensemble-size", "Ko": "--ko", "burn_in": "--burn-in",
+                "truth_sha256": "the --truth file's content (SHA-256)",
+                "options": "the default options per method and N (TUNED in wasserstein_est.experiments.lorenz.settings, "
+                "changed since that campaign ran)"}
+
+
 def _cmd_lorenz(args) -> int:
     import hashlib
     import time
@@ -435,16 +502,23 @@ def _cmd_lorenz(args) -> int:
     try:
         methods = _split_list("--methods", args.methods, tuple(METHOD_UPDATES))
         sha = None
+        Ko = args.ko
         if args.truth is not None:
-            load_truth(args.truth, get_setting(args.setting))  # a clear error before anything is written
+            _, yy = load_truth(args.truth, get_setting(args.setting))  # a clear error before anything is written
             with open(args.truth, "rb") as fh:
                 sha = hashlib.sha256(fh.read()).hexdigest()
+            Ko = yy.shape[0] - 1 if Ko is None else Ko
+        problem = _lorenz_length_problem(get_setting(args.setting), Ko, args.burn_in)
+        if problem:
+            return fail(problem)
         config = LorenzConfig(setting=args.setting, methods=tuple(methods), ensemble_sizes=args.ensemble_size,
                               seed=args.seed, truth=args.truth, truth_sha256=sha, Ko=args.ko, burn_in=args.burn_in)
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers)
+    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers,
+                                        units_per_trial=len(config.methods) * len(config.ensemble_sizes), unit="run",
+                                        renames=LORENZ_FLAGS)
     if records is None:
         return rc
     elapsed = time.perf_counter() - t0

@@ -221,11 +221,11 @@ def linear_update_batch(
 
 
 #: The fast path of a single-Gaussian linear update runs only where every guard of
-#: :func:`~wasserstein_est.updates.kalman.linear_update_batch` is certainly silent: max |S| inside this range (no scaling is needed:
+#: :func:`~wasserstein_est.updates.kalman.linear_update_batch` is certainly silent: the largest entry of S (in absolute value) inside this range (no scaling is needed:
 #: the power-of-two scaling is exact, so the unscaled arithmetic gives the same numbers), S, P and R
 #: positive definite (Cholesky succeeds), and every result finite.  Anything else goes through
 #: :func:`~wasserstein_est.updates.kalman.linear_update_batch`, which raises its documented errors or returns the guarded result.
-_FAST_RANGE = (1e-140, 1e140)
+FAST_RANGE = (1e-140, 1e140)
 
 
 def _fast_linear_update(mean, cov, meas: LinearMeasurement, y, covariance_form: str = "joseph"):
@@ -262,8 +262,8 @@ class _CovariancePart(NamedTuple):
     post_cov: np.ndarray  #: the posterior covariance (n, n), read-only
     gain: np.ndarray  #: K (n, m), read-only
     S: np.ndarray  #: C P C^T + R (m, m), read-only
-    chol: np.ndarray | None  #: lower Cholesky factor of S, None for the scalar-sensor form (``gain[:, 0]`` and
-    #: ``S[0, 0]`` suffice there)
+    chol: np.ndarray | tuple | None  #: lower Cholesky factor of S; None for the scalar-sensor form (``gain[:, 0]``
+    #: and ``S[0, 0]`` suffice there), the floats (l00, l10, l11) for a 2-D sensor
     log_norm: float  #: log det S + m log(2 pi)
 
 
@@ -276,12 +276,15 @@ def fast_covariance_part(cov, C, R, covariance_form: str, R_factor=None) -> _Cov
     """
     m, n = C.shape
     if covariance_form == "joseph":
-        return (_fast_scalar_covariance(cov, C[0], float(R[0, 0])) if m == 1
-                else _fast_joseph_covariance(cov, C, R, R_factor))
+        if m == 1:
+            return _fast_scalar_covariance(cov, C[0], float(R[0, 0]))
+        if m == 2:
+            return _fast_pair_covariance(cov, C, R, R_factor)
+        return _fast_joseph_covariance(cov, C, R, R_factor)
     CP = C @ cov  # (m, n)
     S = CP @ C.T + R
     S = 0.5 * (S + S.T)
-    if not _FAST_RANGE[0] < abs(S).max() < _FAST_RANGE[1]:  # also False for NaN
+    if not FAST_RANGE[0] < abs(S).max() < FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
@@ -313,7 +316,7 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
     S += R
     diag = S.diagonal().tolist()
     # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
-    if not _FAST_RANGE[0] < max(diag) < _FAST_RANGE[1]:  # also False for NaN
+    if not FAST_RANGE[0] < max(diag) < FAST_RANGE[1]:  # also False for NaN
         return None
     L, info = dpotrf(S, lower=1, clean=1)
     if info != 0:
@@ -334,6 +337,48 @@ def _fast_joseph_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
     return _CovariancePart(freeze(post_cov), gain, freeze(S), L, log_norm)
 
 
+def _fast_pair_covariance(cov, C, R, R_factor) -> _CovariancePart | None:
+    r"""The Joseph-form covariance part for a 2-D sensor: S, its Cholesky factor and inverse in closed form.
+
+    With :math:`G = C L_P` and :math:`S = G G^T + R = [[a, b], [b, d]]`: :math:`L_S = [[\sqrt a, 0], [l_{10}, l_{11}]]`,
+    :math:`l_{10} = b / \sqrt a`, :math:`l_{11} = \sqrt{d - l_{10}^2}`, and
+    :math:`S^{-1} = L_S^{-T} L_S^{-1}` in Python floats (a LAPACK call costs more than the arithmetic);
+    :math:`K = (S^{-1} C P)^T` and :math:`P^+ = \Phi \Phi^T`,
+    :math:`\Phi = [L_P - K C L_P,\; K L_R]` as :func:`~wasserstein_est.updates.kalman._fast_joseph_covariance`.
+    ``chol`` is the tuple :math:`(l_{00}, l_{10}, l_{11})`, which
+    :func:`~wasserstein_est.updates.kalman.fast_mean_part` uses in floats too.
+    """
+    n = C.shape[1]
+    LP, info = dpotrf(cov, lower=1, clean=1)
+    if info != 0:  # singular P: the eigendecomposition factor of the general path
+        return None
+    G = C @ LP  # (2, n)
+    (s00, s01), (_, s11) = (G @ G.T).tolist()  # a Gram product (BLAS syrk): exactly symmetric
+    (r00, r01), (_, r11) = R.tolist()
+    a, b, d = s00 + r00, s01 + r01, s11 + r11
+    lo, hi = FAST_RANGE  # the range that needs no rescaling: max |S_ij| = max(a, d) for positive definite S
+    if not (a > 0.0 and d > 0.0 and a < hi and d < hi and (a > lo or d > lo)):  # also False for NaN
+        return None
+    l00 = math.sqrt(a)
+    l10 = b / l00
+    t = d - l10 * l10
+    if not t > 0.0:
+        return None
+    l11 = math.sqrt(t)
+    u, v, w = 1.0 / l00, -l10 / (l00 * l11), 1.0 / l11  # L_S^-1 = [[u, 0], [v, w]]
+    X = np.array([[u * u + v * v, v * w], [v * w, w * w]]) @ (C @ cov)  # S^-1 C P, (2, n)
+    gain = freeze(X).T  # (n, 2) = P C^T S^-1
+    F = np.empty((n, n + 2))
+    np.subtract(LP, gain @ G, out=F[:, :n])
+    np.matmul(gain, R_factor, out=F[:, n:])
+    post_cov = F @ F.T  # a Gram product: BLAS syrk, symmetric
+    # PSD: a finite trace bounds every entry (|P_ij| <= sqrt(P_ii P_jj)); NaN propagates to it
+    if not math.isfinite(post_cov.trace()):
+        return None
+    log_norm = _log_det_factor([l00, l11]) + 2.0 * LOG_2PI
+    return _CovariancePart(freeze(post_cov), gain, freeze(np.array([[a, b], [b, d]])), (l00, l10, l11), log_norm)
+
+
 def _log_det_factor(diag: list) -> float:
     """log det(L L^T) from the (positive) diagonal of L: one log of the product unless it could under/overflow."""
     p = math.prod(diag)
@@ -344,7 +389,7 @@ def _fast_scalar_covariance(cov, c, r) -> _CovariancePart | None:
     """The Joseph-form covariance part for a scalar sensor y = c^T x + n, n ~ N(0, r): S is a number."""
     Pc = cov @ c  # P c = (c^T P)^T, P symmetric
     s = float(Pc @ c) + r  # Python floats from here: cheaper than NumPy scalars
-    if not _FAST_RANGE[0] < s < _FAST_RANGE[1]:  # not positive definite, not finite, or needs scaling
+    if not FAST_RANGE[0] < s < FAST_RANGE[1]:  # not positive definite, not finite, or needs scaling
         return None
     k = Pc / s  # the gain, (n,)
     LP, info = dpotrf(cov, lower=1, clean=1)
@@ -375,6 +420,14 @@ def fast_mean_part(mean, y, C, part: _CovariancePart):
         post_mean = mean + part.gain[:, 0] * nu
         loglik = -0.5 * (nu * nu / part.S[0, 0] + part.log_norm)
         nu = freeze(np.array([nu]))
+    elif type(part.chol) is tuple:  # 2-D sensor: L_S's entries as floats
+        nu = freeze(y - C @ mean)
+        n0, n1 = nu.tolist()
+        l00, l10, l11 = part.chol
+        z0 = n0 / l00
+        z1 = (n1 - l10 * z0) / l11
+        post_mean = mean + part.gain @ nu
+        loglik = -0.5 * (z0 * z0 + z1 * z1 + part.log_norm)
     else:
         nu = freeze(y - C @ mean)
         z, _ = dpotrs(part.chol, nu, lower=1)
@@ -856,6 +909,17 @@ def diffuse_predict(b: DiffuseBelief, dynamics, u=None) -> DiffuseBelief:
 DIFFUSE_RATIO = 1e4
 
 
+def whitened_sensor(L: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """:math:`L^{-1} C` for the lower Cholesky factor L of R, by NumPy's LAPACK solve.
+
+    SciPy's ``solve_triangular`` and its LAPACK ``trtrs`` (SciPy's own OpenBLAS) cost ~17 us to ~20 ms a
+    call on a 2 x 4 system here, the slow end when their threads contend with other work on the machine
+    (as :func:`~wasserstein_est.updates.ensemble.common.whiten` found), against a few microseconds for
+    ``numpy.linalg.solve``; ``run_filter`` calls this once per run.
+    """
+    return np.linalg.solve(L, C)
+
+
 def diffuse_start(belief: Gaussian, meas) -> bool:
     """Whether a Kalman run starts ``belief`` in the two-part form of :class:`DiffuseBelief` (:data:`~wasserstein_est.updates.kalman.DIFFUSE_RATIO`)."""
     if type(meas) is not LinearMeasurement or meas.dim_state != belief.dim:
@@ -864,7 +928,7 @@ def diffuse_start(belief: Gaussian, meas) -> bool:
         L = np.linalg.cholesky(meas.R)
     except np.linalg.LinAlgError:  # a singular R: no whitening; the plain recursion
         return False
-    Cw = solve_triangular(L, meas.C, lower=True)
+    Cw = whitened_sensor(L, meas.C)
     seen = np.einsum("ij,jk,ik->i", Cw, belief.cov, Cw)
     d = np.diag(belief.cov)
     pos = d[d > 0]
@@ -1129,9 +1193,9 @@ def covariance_part_batch(covs: np.ndarray, C: np.ndarray, R: np.ndarray, R_fact
     L, ok = stack_cholesky(S)
     # the range that needs no rescaling: max |S_ij| = max_i S_ii for positive definite S
     diag = np.diagonal(S, axis1=-2, axis2=-1)
-    if K and not (_FAST_RANGE[0] < diag.min() and diag.max() < _FAST_RANGE[1]):  # one test where all are benign
+    if K and not (FAST_RANGE[0] < diag.min() and diag.max() < FAST_RANGE[1]):  # one test where all are benign
         smax = diag.max(axis=-1)
-        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+        ok &= (smax > FAST_RANGE[0]) & (smax < FAST_RANGE[1])  # also False for NaN
     if not ok.all():
         S = np.where(ok[:, None, None], S, np.eye(m))
         L = np.where(ok[:, None, None], L, np.eye(m))
@@ -1157,9 +1221,9 @@ def _long_covariance_part_batch(covs, C, R, R_factor) -> CovariancePartBatch:
     diag = np.diagonal(Lt).T  # (m, K)
     ok = (diag > 0.0).all(axis=0)
     sdiag = np.diagonal(St).T  # the range that needs no rescaling: max |S_ij| = max_i S_ii for PD S
-    if not (_FAST_RANGE[0] < sdiag.min() and sdiag.max() < _FAST_RANGE[1]):
+    if not (FAST_RANGE[0] < sdiag.min() and sdiag.max() < FAST_RANGE[1]):
         smax = sdiag.max(axis=0)
-        ok &= (smax > _FAST_RANGE[0]) & (smax < _FAST_RANGE[1])  # also False for NaN
+        ok &= (smax > FAST_RANGE[0]) & (smax < FAST_RANGE[1])  # also False for NaN
     if not ok.all():
         St[:, :, ~ok] = Lt[:, :, ~ok] = np.eye(m)[:, :, None]
         diag = np.diagonal(Lt).T
@@ -1219,7 +1283,7 @@ def _scalar_covariance_part_batch(covs, c, r) -> CovariancePartBatch:
     K, n = covs.shape[:2]
     CP = (covs.reshape(K * n, n) @ c).reshape(K, n)  # P_k c = (c^T P_k)^T
     s = CP @ c + r  # S_k
-    ok = (s > _FAST_RANGE[0]) & (s < _FAST_RANGE[1])  # positive definite and needs no rescaling
+    ok = (s > FAST_RANGE[0]) & (s < FAST_RANGE[1])  # positive definite and needs no rescaling
     s = np.where(ok, s, 1.0)
     gains = CP / s[:, None]  # (K, n)
     # Joseph form as a Gram matrix F F^T, F = [(I - k c^T) L_P, k sqrt(r)] (see joseph_covariance)

@@ -96,8 +96,8 @@ def exact_coupling(w: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, str]:
     r"""The LP's optimal coupling by POT's network simplex; status "ok" or POT's warning.
 
     The rows of members whose weights sum to at most
-    :data:`~wasserstein_est.updates.ensemble.etpf.NEGLIGIBLE_MASS` in all are
-    left out (their mass renormalized onto the others): the LP shrinks from
+    :data:`~wasserstein_est.updates.ensemble.etpf.NEGLIGIBLE_MASS` in all are left out
+    (their mass renormalized onto the others): the LP shrinks from
     :math:`N \times N` to :math:`K \times N`, :math:`K` the members that carry weight,
     and the analysis moves by at most that mass times the ensemble's diameter, round-off.
     At L63 weights this is 10-30x faster at N = 500-1000 (``benchmarks/bench_etpf.py``).
@@ -264,13 +264,13 @@ def _localized(prior: Ensemble, X: np.ndarray, Dw: np.ndarray, loc: Localization
     local_ll = -0.5 * (Dw**2) @ loc.obs_taper.T  # (N, n): sum_k rho_lk d_jk^2
     diff2 = (X[:, None, :] - X[None, :, :]) ** 2  # (N, N, n)
     costs = diff2 @ loc.state_taper  # (N, N, n): sum_s rho_ls (x_is - x_js)^2 (state_taper symmetric)
+    lw = logw0[:, None] + local_ll
+    W = np.exp(lw - logsumexp(lw, axis=0))  # (N, n): the local weights, one logsumexp for all variables
+    W /= W.sum(axis=0)
     Xa = np.empty_like(X)
     status = "ok"
     for l in range(n):
-        lw = logw0 + local_ll[:, l]
-        w = np.exp(lw - logsumexp(lw))
-        w /= w.sum()
-        T, st = coupling(w, costs[:, :, l], method, epsilon)
+        T, st = coupling(W[:, l], costs[:, :, l], method, epsilon)
         if T is None:
             raise ValueError(f"the localized ETPF coupling failed at variable {l} ({st}); use method='exact'")
         if st != "ok":
