@@ -80,7 +80,8 @@ def test_fewer_trials_than_the_campaign_holds_is_refused_naming_trials(tmp_path,
     capsys.readouterr()
     assert duffing(tmp_path, "--trials", "1") == 2
     assert one_error_line(capsys) == (f"cannot continue {tmp_path} with 1 trial(s): it is a campaign of 2; "
-                                      "pass at least 2 (--trials 2)")
+                                      "pass at least 2 (--trials 2), choose another --out, or pass --force to "
+                                      "discard it")
 
 
 def test_a_folder_that_holds_no_campaign_is_refused(tmp_path, capsys):
@@ -252,3 +253,13 @@ def test_a_finished_rerun_prints_one_line_and_no_progress(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err == (f"{PROG}{tmp_path} holds this campaign (the same options): 1 of 1 trial(s) done; nothing to run, "
                    "its summary follows\n")
+
+
+def test_a_misspelled_flag_gets_the_subcommands_usage_and_the_closest_flag(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["duffing", "--n-trials", "2"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: wasserstein-est duffing ")
+    assert err.strip().endswith("wasserstein-est duffing: error: unrecognized arguments: --n-trials 2 "
+                                "(did you mean --trials?)")

@@ -470,3 +470,13 @@ def test_run_filter_tracks_lorenz63_and_is_reproducible(update, N, options):
     rmse = np.sqrt(np.mean((run.means[20:] - truth[20:]) ** 2))
     assert rmse < 1.5  # the observation noise is sqrt(2) = 1.41 per component: the filter beats the data
     assert np.isfinite(run.log_likelihood)
+
+
+def test_ensemble_shape_errors_name_the_layout():
+    # members are rows: a 1-D array and a transposed ensemble are told so, with the fix
+    with pytest.raises(ValueError, match=r"members must be a 2-D array of shape \(N, n\).*got shape \(50,\)"):
+        we.Ensemble(np.zeros(50))
+    ens = we.Ensemble(np.random.default_rng(0).normal(size=(2, 50)))  # 2 "members" of dimension 50
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.1]])
+    with pytest.raises(ValueError, match=r"members are its rows, shape \(N, n\) = \(2, 50\).*members.T"):
+        we.etpf_update(ens, meas, [0.4])

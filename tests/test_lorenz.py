@@ -243,7 +243,7 @@ def test_resume_changes_no_finished_trial(tmp_path, monkeypatch):
     calls = []
     real = lorenz_campaign.run_trial
     monkeypatch.setattr(lorenz_campaign, "run_trial", lambda c, t: calls.append(t) or real(c, t))
-    _, rc = _cli(tmp_path, "--trials", "2", "--resume")
+    _, rc = _cli(tmp_path, "--trials", "2", "--resume", "--workers", "1")  # in this process: calls are seen
     assert rc == 0
     assert calls == [1]
     assert (out / "trials.jsonl").read_bytes().startswith(first)

@@ -349,6 +349,11 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
     return records, None
 
 
+def _workers(args) -> int:
+    """``--workers``, or by default the available cores, at most ``--trials`` (every campaign command)."""
+    return args.workers if args.workers is not None else max(1, min(_available_cores(), args.trials))
+
+
 def _documented_campaign_hint(config, trials: int) -> str | None:
     """The pointer to the 100-trial campaign, for a shorter run of the paper's setting (any seed); else None."""
     from .experiments.duffing.experiment import DuffingConfig
@@ -378,7 +383,7 @@ def _cmd_duffing(args) -> int:
         )
     except ValueError as exc:
         return fail(exc)
-    workers = args.workers if args.workers is not None else max(1, min(_available_cores(), args.trials))
+    workers = _workers(args)
     records, rc = _run_campaign_command("wasserstein-est duffing", run_campaign, config, args, workers)
     if records is None:
         return rc
@@ -433,7 +438,7 @@ def _cmd_robust(args) -> int:
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, args.workers,
+    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, _workers(args),
                                         units_per_trial=len(config.settings), unit="setting")
     if records is None:
         return rc
@@ -445,7 +450,7 @@ def _cmd_robust(args) -> int:
                     f"(the trials are kept in {args.out}/trials.jsonl)")
     print(format_summary(summary))
     figs = [f for f in FIGURES if f[4:-4] in config.settings]
-    print(f"campaign time {elapsed:.1f} s ({args.workers if args.scheduler is None else 'Dask'} worker(s)); "
+    print(f"campaign time {elapsed:.1f} s ({_workers(args) if args.scheduler is None else 'Dask'} worker(s)); "
           f"results in {args.out}: config.json, trials.jsonl, curves.csv, summary.json, README.md, {', '.join(figs)}")
     return 0
 
@@ -516,7 +521,7 @@ def _cmd_lorenz(args) -> int:
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, args.workers,
+    records, rc = _run_campaign_command("wasserstein-est lorenz", run_campaign, config, args, _workers(args),
                                         units_per_trial=len(config.methods) * len(config.ensemble_sizes), unit="run",
                                         renames=LORENZ_FLAGS)
     if records is None:
@@ -653,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="comma-separated subset of small_fix,small_tv,large_fix,large_tv (default: all four)")
     rob.add_argument("--fw-tol", type=float, default=rc.fw_tol,
                      help=f"Frank-Wolfe relative duality gap per filter step (default {rc.fw_tol:g})")
-    rob.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    rob.add_argument("--workers", type=int, default=None,
+                     help="local worker processes (default: the available cores, at most --trials)")
     _add_campaign_options(rob, seed=rc.seed)
     rob.set_defaults(func=_cmd_robust)
 
@@ -683,17 +689,35 @@ def build_parser() -> argparse.ArgumentParser:
     lor.add_argument("--burn-in", type=float, default=None, metavar="T",
                      help="analyses at times <= T are not scored (default the setting's: 16 / 20)")
     lor.add_argument("--out", default="results/lorenz", help="results folder (default: results/lorenz)")
-    lor.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
+    lor.add_argument("--workers", type=_positive_int, default=None,
+                     help="local worker processes (default: the available cores, at most --trials)")
     _add_campaign_options(lor, seed=2012)
     lor.set_defaults(func=_cmd_lorenz)
+    parser.commands = dict(sub.choices)  # the subcommands' parsers, for their own error messages
     return parser
+
+
+def _parse(argv) -> argparse.Namespace:
+    """Parse; an unknown option is reported by its subcommand's parser (its usage), with the closest flag."""
+    import difflib
+
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        cmd = parser.commands[args.command]
+        flags = [o for a in cmd._actions for o in a.option_strings if o.startswith("--")]
+        hints = [m[0] for e in extra if e.startswith("-")
+                 and (m := difflib.get_close_matches(e.split("=")[0], flags, n=1, cutoff=0.7))]
+        cmd.error(f"unrecognized arguments: {' '.join(extra)}"
+                  + (f" (did you mean {', '.join(dict.fromkeys(hints))}?)" if hints else ""))
+    return args
 
 
 def main(argv=None) -> int:
     """The command line; Ctrl-C anywhere in it (before a campaign starts, or while its summary and figures
     are written) is one line on stderr and exit status 130, never a traceback."""
     try:
-        args = build_parser().parse_args(argv)
+        args = _parse(argv)
         return args.func(args)
     except KeyboardInterrupt:
         parsed = locals().get("args")

@@ -447,7 +447,8 @@ def _check_trial_count(out: Path, n_trials: int, old_trials) -> None:
     if isinstance(old_trials, int) and n_trials < old_trials:
         raise CampaignError(
             f"cannot continue {out} with {n_trials} trial(s): it is a campaign of {old_trials}; "
-            f"pass at least {old_trials} (--trials {old_trials})"
+            f"pass at least {old_trials} (--trials {old_trials}), choose another --out, or pass --force to "
+            "discard it"
         )
 
 

@@ -51,6 +51,9 @@ class Ensemble(Frozen):
     __slots__ = ("_X", "_w", "_uniform")
 
     def __init__(self, members, weights=None):
+        if np.ndim(members) != 2:
+            raise ValueError(f"members must be a 2-D array of shape (N, n): one row per member, one column per "
+                             f"state variable; got shape {np.shape(members)}")
         X = check_array(members, "members", ndim=2)
         if X.shape[0] < 2:
             raise ValueError(f"members must hold at least two members (rows); got shape {X.shape}")

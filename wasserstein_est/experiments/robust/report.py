@@ -50,7 +50,7 @@ def figure_setting(summary: dict, name: str, path, smooth: int = 20) -> None:
         ax.semilogx(np.arange(1, sm.size + 1), sm, label=DISPLAY_NAMES[filt] + extra, lw=1.5)
     coeff, tv = next((c, t) for n, c, t in SETTINGS if n == name)
     ax.set_title(rf"{name}: perturbation $c_\Delta$ = {coeff}, {'time-varying' if tv else 'fixed'} "
-                 f"({summary['trials']} trials)", fontsize=10)
+                 f"({summary['trials']} trial{'' if summary['trials'] == 1 else 's'})", fontsize=10)
     ax.set_xlabel(f"time step (error: {smooth}-step moving average)" if sm.size < curve.size else "time step")
     ax.set_ylabel("empirical error (dB)")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=8, frameon=False, ncol=1)

@@ -55,7 +55,13 @@ def check_pair(prior, meas, y):
                          "(the Gaussian updates are update='kalman' and 'gsf')")
     if not isinstance(meas, (LinearMeasurement, NonlinearMeasurement)):
         raise ValueError(f"meas must be a LinearMeasurement or NonlinearMeasurement; got {type(meas).__name__}")
-    meas.check_state_dim(prior.dim)
+    try:
+        meas.check_state_dim(prior.dim)
+    except ValueError as exc:
+        if prior.size == meas.dim_state:  # (n, N) passed for (N, n)
+            raise ValueError(f"{exc}; the ensemble's members are its rows, shape (N, n) = {prior.members.shape}: "
+                             "pass the members transposed (members.T)") from None
+        raise
     return meas.check_y(y)
 
 
