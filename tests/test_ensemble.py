@@ -50,7 +50,7 @@ def test_moments_match_numpy_weighted_covariance():
     ([[1.0], [2.0]], [0.5, 0.6], "must sum to one"),
     ([[1.0], [2.0]], [1.5, -0.5], "non-negative"),
     ([[1.0], [2.0]], [1.0], "2 entries"),
-    ([1.0, 2.0], None, "2-dimensional"),
+    ([1.0, 2.0], None, r"members must be a 2-D array of shape \(N, n\)"),
 ])
 def test_bad_ensembles_are_refused_naming_the_argument(members, weights, match):
     with pytest.raises(ValueError, match=match):
