@@ -3,7 +3,7 @@
 Run:  python benchmarks/bench_beyond.py
 1. per-update cost of the linearizations of a range sensor vs the linear sensor (M = 10, n = 2);
 2. a mixture-noise update (K = 2) with reduction back to 10 components;
-3. w2_mixture (cvxpy + Clarabel LP) vs POT's gmm_ot_loss at M = 10 and 100;
+3. w2_mixture (its default: the Gaussian W2 costs, then POT's network simplex on the weights) vs POT's gmm_ot_loss at M = 10 and 100;
 4. gsf_update_batch over T = 1000 measurements vs a loop of gsf_update.
 """
 
@@ -57,7 +57,7 @@ def main() -> None:
         err = abs(we.w2_mixture(a, b) ** 2 / ot.gmm.gmm_ot_loss(a.means, b.means, a.covs, b.covs, a.weights,
                                                                  b.weights) - 1)
         rows.append([M, f"{ours * 1e3:.2f}", f"{pot * 1e3:.2f}", f"{ours / pot:.1f}x", f"{err:.1e}"])
-    print("\n**w2_mixture (cvxpy + Clarabel LP) vs POT gmm_ot_loss (network simplex)**\n")
+    print("\n**w2_mixture (default method) vs POT gmm_ot_loss**\n")
     print_table(["M", "ours (ms)", "POT (ms)", "ours / POT", "relative difference of MW2^2"], rows)
 
     meas = we.LinearMeasurement(np.eye(2), 0.1 * np.eye(2))

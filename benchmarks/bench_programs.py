@@ -25,7 +25,7 @@ from _timing import machine_line, median_seconds, print_table  # noqa: E402
 
 import wasserstein_est as we  # noqa: E402
 from wasserstein_est.programs.linear_map import solve_gsf_bound, solve_kalman_w2  # noqa: E402
-from wasserstein_est.programs.ngsf import NGSFSolver, ngsf_update  # noqa: E402
+from wasserstein_est.programs.ngsf import NGSFSolver, check_problem_size, ngsf_update  # noqa: E402
 
 
 def instance(M, n, m, rng):
@@ -149,6 +149,11 @@ def table_scaling(rng):
             for method in ("ipopt", "sqpmethod", "slsqp"):
                 if method == "sqpmethod" and M * n * n + M > 1000:
                     cells.append("skipped (dense QP: minutes)")
+                    continue
+                try:
+                    check_problem_size(M, n, n, method)
+                except ValueError:  # SLSQP's dense problem is refused beyond 250 variables (its message names it)
+                    cells.append(f"refused ({M * (n * n + 1)} variables)")
                     continue
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")

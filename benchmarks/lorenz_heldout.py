@@ -175,6 +175,8 @@ def main(argv=None) -> int:
     p.add_argument("--ko", type=int, default=1000, help="Ko of the held-out runs (default 1000)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="results/lorenz_heldout")
+    p.add_argument("--json", default=None, metavar="FILE",
+                   help="also write the held-out rmse.a per method, N and truth here (the gallery's data)")
     args = p.parse_args(argv)
     if args.tune_ko is None:
         args.tune_ko = TUNE_KO[args.setting]
@@ -254,6 +256,16 @@ def main(argv=None) -> int:
                 and all(a is not None for a in al) else ""
             print(f"  {m} N={N} {chosen[m, N]}: {vals}{extra}")
     (folder / "chosen.json").write_text(json.dumps({f"{m},{N}": o for (m, N), o in chosen.items()}, indent=1))
+    if args.json:
+        from wasserstein_est.experiments.lorenz.settings import LOST_TRACK
+
+        table = {"setting": args.setting, "ko": args.ko, "truths": list(heldout), "sizes": list(sizes),
+                 "lost_track": LOST_TRACK, "command": "python benchmarks/lorenz_heldout.py " + " ".join(argv or sys.argv[1:]),
+                 "methods": {(("dapper " if fam == "dapper" else "") + m): {
+                     str(N): [r["rmse_a"] for r in sorted(byN.get(N, []), key=lambda r: r["trial"])] for N in sizes}
+                     for (fam, m), byN in rows.items()},
+                 "options": {m: {str(N): chosen[m, N] for N in sizes} for m in methods}}
+        Path(args.json).write_text(json.dumps(table, indent=1) + "\n")
     return 0
 
 

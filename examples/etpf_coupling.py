@@ -96,3 +96,40 @@ for name, opts in methods.items():
     err = np.sqrt(np.mean((run.means[50:] - truth[50:]) ** 2, axis=1)).mean()
     spread = np.sqrt(np.mean(np.diagonal(run.covs[50:], axis1=1, axis2=2), axis=1)).mean()
     print(f"{name:32s} {err:6.3f}  {spread:6.3f}")
+
+# %%
+# The benchmark against DAPPER on held-out truths
+# -----------------------------------------------
+# rmse.a against N from the full benchmark: 4 held-out truths of ``sakov2012``, 1001
+# analyses each, options tuned on other truths, DAPPER 1.7.1's EnKF('Sqrt') and PartFilt
+# on the same truths (written by the command stored in the file; DAPPER is not needed to
+# draw it).  A point above the dotted line is a mean over truths some of which lost track.
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+here = Path(__file__).resolve().parent if "__file__" in globals() else Path("examples")
+table = json.loads((here / "data" / "lorenz_heldout_sakov2012.json").read_text())
+sizes = sorted(int(N) for N in table["sizes"])
+labels = {"enkf": "our EnKF (sqrt)", "pf": "our PF", "etpf": "ETPF", "hybrid_etpf": "hybrid ETPF -> ETKF",
+          "dapper enkf": "DAPPER EnKF('Sqrt')", "dapper pf": "DAPPER PartFilt"}
+fig, ax = plt.subplots(figsize=(6.5, 4))
+for name, byN in table["methods"].items():
+    means = [np.mean([v for v in byN[str(N)] if v is not None]) for N in sizes]
+    ax.plot(sizes, means, "s--" if name.startswith("dapper") else "o-", label=labels.get(name, name))
+ax.axhline(table["lost_track"], color="grey", ls=":", lw=0.8, label="lost track (rmse.a > 2)")
+ax.set_xscale("log")
+ax.set_yscale("log")
+ax.set_xticks(sizes, [str(N) for N in sizes])
+ax.set_xlabel("ensemble size N")
+ax.set_ylabel("rmse.a (mean over 4 held-out truths)")
+ax.set_title("Lorenz-63 sakov2012: ours and DAPPER's on the same truths", fontsize=10)
+ax.legend(fontsize=7, loc="upper right")
+fig.tight_layout()
+best_ot = {N: min(np.mean(table["methods"][m][str(N)]) for m in ("etpf", "hybrid_etpf")) for N in sizes}
+best_dapper = {N: min(np.mean(table["methods"][m][str(N)]) for m in ("dapper enkf", "dapper pf")) for N in sizes}
+for N in sizes:
+    print(f"N = {N:3d}: best OT filter {best_ot[N]:.3f}, better of DAPPER's {best_dapper[N]:.3f}")
+# The check: the file's numbers are the findings page's (hybrid at N = 20: 0.473; PartFilt at N = 100: 0.369).
+assert abs(np.mean(table["methods"]["hybrid_etpf"]["20"]) - 0.473) < 5e-4
+assert abs(np.mean(table["methods"]["dapper pf"]["100"]) - 0.369) < 5e-4
+print("PASS: the held-out table read back as published")
