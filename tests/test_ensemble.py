@@ -217,24 +217,38 @@ def test_rejuvenation_keeps_the_mean_and_adds_the_forecast_spread():
 
 
 def test_analysis_rejuvenation_draws_with_the_weighted_covariance():
-    # the regularized-PF choice: noise h * xi, xi_j = sum_i Z_ji sqrt(w_i) (x_i - xbar_w), centred, Z ~ N(0, 1)
-    # from the update's stream; by hand from the same seed, and its expected covariance is h^2 P_w (numpy's
-    # weighted covariance, ddof=0) times (N - 1)/N from the centring
+    # the regularized-PF choice: noise h * xi, xi_j = sum_i Z_ji sqrt(w_i / (1 - sum w^2)) (x_i - xbar_w),
+    # centred, Z ~ N(0, 1) from the update's stream; by hand from the same seed, and its expected covariance is
+    # h^2 P_w (the unbiased weighted covariance, DAPPER's raw_C12) times (N - 1)/N from the centring
     X = cloud(50, 2, 13)
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.3]])
     plain = we.etpf_update(we.Ensemble(X), meas, [0.5])
     rej = we.etpf_update(we.Ensemble(X), meas, [0.5], rejuvenation=0.4, rng=3, rejuvenation_cov="analysis")
     w = plain.weights
     Z = np.random.default_rng(3).standard_normal((50, 50))
-    xi = Z @ (np.sqrt(w)[:, None] * (X - np.average(X, axis=0, weights=w)))
+    xi = Z @ (np.sqrt(w / (1 - w @ w))[:, None] * (X - np.average(X, axis=0, weights=w)))
     xi -= xi.mean(axis=0)
     np.testing.assert_allclose(rej.posterior.members - plain.posterior.members, 0.4 * xi, atol=1e-12)
-    Pw = np.cov(X.T, aweights=w, ddof=0)
+    Pw = np.cov(X.T, aweights=w, ddof=0) / (1 - w @ w)
     draws = [we.etpf_update(we.Ensemble(X), meas, [0.5], rejuvenation=1.0, rng=k, rejuvenation_cov="analysis")
              for k in range(200)]
     noise = np.concatenate([d.posterior.members - plain.posterior.members for d in draws])
     np.testing.assert_allclose(noise.T @ noise / noise.shape[0], Pw * 49 / 50, atol=0.1 * np.abs(Pw).max())
     assert np.linalg.norm(Pw - np.cov(X.T)) > 0.3  # informative: the forecast covariance would fail the check
+
+
+def test_analysis_rejuvenation_with_degenerate_weights_keeps_a_spread():
+    # one member takes all the weight (R tiny, y on member 7): P_w would be 0 and the ensemble would collapse;
+    # as DAPPER's raw_C12 the noise then takes the unweighted covariance (numpy's np.cov, ddof=1)
+    X = cloud(50, 3, 5)
+    meas = we.LinearMeasurement(np.eye(3), 1e-4 * np.eye(3))
+    plain = we.etpf_update(we.Ensemble(X), meas, X[7])
+    assert plain.status == "degenerate" and plain.weights.max() > 1 - 1e-10
+    draws = [we.etpf_update(we.Ensemble(X), meas, X[7], rejuvenation=1.0, rng=k, rejuvenation_cov="analysis")
+             for k in range(200)]
+    noise = np.concatenate([d.posterior.members - plain.posterior.members for d in draws])
+    C = np.cov(X.T)
+    np.testing.assert_allclose(noise.T @ noise / noise.shape[0], C * 49 / 50, atol=0.1 * np.abs(C).max())
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -193,11 +193,15 @@ REJUVENATION_COVS = ("forecast", "analysis")
 
 def rejuvenation_anomalies(X: np.ndarray, w: np.ndarray, cov: str) -> np.ndarray:
     r"""Anomalies whose Gram matrix over :math:`N - 1` is the noise covariance: the forecast's
-    :math:`X - \bar x`, or :math:`\sqrt{N-1}\, \mathrm{diag}(\sqrt w)(X - \bar x_w)` (covariance :math:`P_w`)."""
+    :math:`X - \bar x`, or :math:`\sqrt{N-1}` times the weighted anomalies of
+    :func:`~wasserstein_est.updates.ensemble.pf.weighted_anomalies` (the unbiased weighted
+    covariance :math:`P_w`, uniform weights in place of degenerate ones: DAPPER's ``raw_C12``,
+    the regularized PF's jitter)."""
     if cov == "forecast":
         return X - X.mean(axis=0)
-    mu = w @ X
-    return np.sqrt((X.shape[0] - 1) * w)[:, None] * (X - mu)
+    from .pf import weighted_anomalies
+
+    return np.sqrt(X.shape[0] - 1) * weighted_anomalies(X, w)
 
 
 def check_rejuvenation_cov(cov) -> str:

@@ -49,10 +49,16 @@ def weighted_spread(X: np.ndarray, w: np.ndarray) -> np.ndarray:
     with uniform weights in place of degenerate ones (:math:`\max_j w_j \ge 1 - 10^{-10}`),
     in the mean as well as in the sum, as DAPPER's ``raw_C12`` does.
     """
+    A = weighted_anomalies(X, w)
+    return A.T @ A
+
+
+def weighted_anomalies(X: np.ndarray, w: np.ndarray) -> np.ndarray:
+    r"""Anomalies A (N, n) with :math:`A^T A = P_w` (:func:`weighted_spread`, degenerate weights included):
+    :math:`A_j = \sqrt{w_j / (1 - \sum_i w_i^2)}\,(x_j - ar x_w)`."""
     N = X.shape[0]
     wu = w if w.max() < 1 - 1e-10 else np.full(N, 1.0 / N)
-    A = X - wu @ X
-    return (A.T * wu) @ A / (1.0 - float(wu @ wu))
+    return np.sqrt(wu / (1.0 - float(wu @ wu)))[:, None] * (X - wu @ X)
 
 
 def jitter_factor(X: np.ndarray, w: np.ndarray, reg: float) -> np.ndarray:
