@@ -581,3 +581,24 @@ def test_ensemble_shape_errors_name_the_layout():
     meas = we.LinearMeasurement([[1.0, 0.0]], [[0.1]])
     with pytest.raises(ValueError, match=r"members are its rows, shape \(N, n\) = \(2, 50\).*members.T"):
         we.etpf_update(ens, meas, [0.4])
+
+
+def test_adaptive_alpha_on_a_weighted_prior_holds_it_to_its_own_effective_size():
+    # a weighted prior can miss tau N at every alpha (its N_eff is low at alpha = 0); the target is then
+    # tau N_eff(prior): met, checked against a brute-force grid, and the update runs (it raised via the ETKF)
+    from wasserstein_est.updates.ensemble.hybrid import adaptive_alpha, log_effective_size
+
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(60, 2))
+    w0 = rng.dirichlet(np.full(60, 0.1))
+    meas = we.LinearMeasurement([[1.0, 0.0]], [[0.5]])
+    loglik = -0.5 * (0.3 - X[:, 0]) ** 2 / 0.5
+    lw0 = np.log(w0)
+    assert np.exp(log_effective_size(lw0, loglik, 0.0)) < 0.5 * 60  # tau N out of reach at alpha = 0
+    a = adaptive_alpha(lw0, loglik, 0.5)
+    goal = np.log(0.5) + log_effective_size(lw0, loglik, 0.0)
+    grid = np.linspace(0, 1, 2001)
+    ok = grid[[log_effective_size(lw0, loglik, g) >= goal for g in grid]]
+    assert a >= ok.max() - 1e-3 and log_effective_size(lw0, loglik, a) >= goal
+    step = we.hybrid_etpf_update(we.Ensemble(X, w0), meas, [0.3], alpha="adaptive", ess_target=0.5)
+    assert step.alpha == pytest.approx(a) and step.alpha > 0

@@ -241,5 +241,7 @@ def test_log_progress_lines_are_at_most_one_per_interval_with_the_last_always(ca
     lines = capsys.readouterr().err.splitlines()
     assert [ln.split(", about")[0] for ln in lines] == [
         "prog: settings done 0/20, trials done 0/2", "prog: settings done 5/20, trials done 0/2",
-        "prog: settings done 10/20, trials done 0/2", "prog: settings done 15/20, trials done 1/2",
+        "prog: settings done 10/20, trials done 0/2",
+        "prog: settings done 10/20, trials done 1/2",  # the finished trial at t = 10, not held back
+        "prog: settings done 15/20, trials done 1/2",
         "prog: settings done 20/20, trials done 1/2", "prog: settings done 20/20, trials done 2/2"]

@@ -200,8 +200,8 @@ class _CampaignProgress:
     On a terminal, a tqdm bar over the units (its ETA from the rate so far) with the
     trials as postfix; in a log file, one whole line per change
     (``settings 5/24, trials 1/6 done, about 3.2 min left``), at most one every
-    :attr:`LOG_INTERVAL` seconds (the first and the last always), never a bar sharing a
-    line with the table.  ``units_per_trial`` = 1 counts trials only.
+    :attr:`LOG_INTERVAL` seconds for units inside a trial (the first line, a finished trial
+    and the last always), never a bar sharing a line with the table.  ``units_per_trial`` = 1 counts trials only.
     """
 
     #: Seconds between two progress lines in a log file (a 100-trial robust run wrote 516 lines).
@@ -269,7 +269,8 @@ class _CampaignProgress:
             return
         now, last = self.clock(), (self.shown_at if self.shown is not None else None)
         final = n >= self.total and self.done_trials >= self.trials
-        if last is not None and not final and now - last < self.LOG_INTERVAL:
+        trial_finished = self.shown is not None and self.done_trials != self.shown[1]  # never held back
+        if last is not None and not final and not trial_finished and now - last < self.LOG_INTERVAL:
             return
         self.shown, self.shown_at = (n, self.done_trials), now
         what = (f"trials done {self.done_trials}/{self.trials}" if self.upt == 1 else

@@ -51,10 +51,10 @@ class Ensemble(Frozen):
     __slots__ = ("_X", "_w", "_uniform")
 
     def __init__(self, members, weights=None):
-        if np.ndim(members) != 2:
+        X = check_array(members, "members")
+        if X.ndim != 2:
             raise ValueError(f"members must be a 2-D array of shape (N, n): one row per member, one column per "
-                             f"state variable; got shape {np.shape(members)}")
-        X = check_array(members, "members", ndim=2)
+                             f"state variable; got shape {X.shape}")
         if X.shape[0] < 2:
             raise ValueError(f"members must hold at least two members (rows); got shape {X.shape}")
         if weights is None:

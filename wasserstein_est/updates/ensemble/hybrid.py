@@ -30,7 +30,10 @@ found by bisection to :data:`~wasserstein_est.updates.ensemble.hybrid.ALPHA_TOL`
 :math:`\alpha` (its log's derivative is :math:`2(\mathbb E_{\alpha}\ell - \mathbb E_{2\alpha}\ell)
 \le 0`), so the crossing is unique.  Near-uniform weights give :math:`\alpha = 1` (the
 ETPF, then the ETKF stage's inflation and rotation only: its :math:`R/(1-\alpha)` is
-infinite), sharp likelihoods give a small :math:`\alpha` (mostly ETKF).
+infinite), sharp likelihoods give a small :math:`\alpha` (mostly ETKF).  A weighted
+prior (:math:`N^-_{\mathrm{eff}} < N`) is held to :math:`\tau N^-_{\mathrm{eff}}` instead of
+:math:`\tau N`, which :math:`\alpha = 0` always meets (a weighted prior could miss
+:math:`\tau N` at every :math:`\alpha`, and the ETKF of :math:`\alpha = 0` takes no weights).
 """
 
 from __future__ import annotations
@@ -65,7 +68,8 @@ def log_effective_size(log_w0: np.ndarray, loglik: np.ndarray, alpha: float) -> 
 
 
 def adaptive_alpha(log_w0: np.ndarray, loglik: np.ndarray, ess_target: float, tol: float = ALPHA_TOL) -> float:
-    r"""The largest :math:`\alpha \in [0, 1]` with :math:`N_{\mathrm{eff}}(\alpha) \ge \tau N` (module docstring).
+    r"""The largest :math:`\alpha \in [0, 1]` with :math:`N_{\mathrm{eff}}(\alpha) \ge \tau N`
+    (:math:`\tau N^-_{\mathrm{eff}}` for a weighted prior; module docstring).
 
     Parameters
     ----------
@@ -85,7 +89,10 @@ def adaptive_alpha(log_w0: np.ndarray, loglik: np.ndarray, ess_target: float, to
         (meets the target; ``alpha + tol`` does not); 0.0 if no positive
         :math:`\alpha` found by the bisection meets it.
     """
-    goal = np.log(ess_target * loglik.shape[0])
+    N = loglik.shape[0]
+    uniform = bool(np.all(log_w0 == log_w0[0]))
+    # tau N, or tau times a weighted prior's own N_eff (module docstring)
+    goal = np.log(ess_target * N) if uniform else np.log(ess_target) + log_effective_size(log_w0, loglik, 0.0)
     if log_effective_size(log_w0, loglik, 1.0) >= goal:
         return 1.0
     lo, hi = 0.0, 1.0
