@@ -409,3 +409,21 @@ def test_ill_conditioned_sigma_converges_and_the_scalar_dual_agrees(rho):
     r = we.wdr_frank_wolfe(np.zeros(d), S, n, rho)
     assert r.status == "optimal" and r.relative_gap <= 1e-12
     assert scalar_dual(r.G, S, n, rho) == pytest.approx(r.objective, rel=1e-9)
+
+
+def test_the_batch_treats_large_radii_and_max_iter_as_the_single_solver():
+    # review findings: the batch finished problems stopped by the caller's max_iter as "converged", ran 1117
+    # Frank-Wolfe iterations at rho = 100 before the root, and raised numpy's LinAlgError at rho = 1e11
+    rng = np.random.default_rng(12)
+    A = rng.normal(size=(5, 5))
+    Sig = A @ A.T + np.eye(5)
+    mu = np.zeros((1, 5))
+    for rho in (1e2, 1e8, 1e11):
+        single = we.wdr_frank_wolfe(mu[0], Sig, 2, rho)
+        batch = we.wdr_frank_wolfe_batch(mu, Sig[None], 2, rho)
+        assert single.status == "optimal" and bool(batch["converged"][0])
+        np.testing.assert_allclose(batch["G"][0], single.G, rtol=1e-9, atol=0)
+    with pytest.raises(ValueError, match="times the scale of Sigma"):
+        we.wdr_frank_wolfe_batch(mu, Sig[None], 2, 1e13 * np.sqrt(np.trace(Sig) / 5))
+    capped = we.wdr_frank_wolfe_batch(mu, Sig[None], 2, 0.5, max_iter=3)
+    assert not capped["converged"][0] and capped["iterations"][0] == 3

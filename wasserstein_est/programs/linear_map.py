@@ -60,10 +60,15 @@ class LinearMapW2Program:
     r"""The DPP program :math:`\min \sum_i \|G_i P^{(1)}_i + H_i P^{(2)}_i + P^{(3)}_i\|_F^2`.
 
     Build once per shape ``(M, n, m)``; :meth:`solve` sets the parameters and
-    re-solves without recompiling.
+    re-solves without recompiling.  The cached programs are shared: :meth:`solve_with`
+    sets the data and solves under the program's lock, so threads do not overwrite each
+    other's parameters between the two.
     """
 
     def __init__(self, M: int, n: int, m: int):
+        import threading
+
+        self.lock = threading.RLock()
         self.shape = (M, n, m)
         N = 2 * n + m
         self.G = [cp.Variable((n, n), name=f"G{i}") for i in range(M)]
@@ -88,6 +93,12 @@ class LinearMapW2Program:
             self.P1[i].value = Fx
             self.P2[i].value = Ci @ Fx - Ci @ Fe + Fn
             self.P3[i].value = Fe - Fx
+
+    def solve_with(self, factors: np.ndarray, C: np.ndarray, solver: str = DEFAULT_SOLVER, **solver_options) -> dict:
+        """:meth:`set_data` then :meth:`solve`, as one step under the program's lock."""
+        with self.lock:
+            self.set_data(factors, C)
+            return self.solve(solver, **solver_options)
 
     def solve(self, solver: str = DEFAULT_SOLVER, **solver_options) -> dict:
         """Solve with the current data; returns status, objective, gains and timings."""
@@ -329,8 +340,7 @@ def solve_kalman_w2(
                              f"{np.max(np.abs(prior.mean)):.3g})") from None
         raise exc
     prog = get_program(1, n, m, rebuild=rebuild)
-    prog.set_data(psd_factor(S)[None], Cs)
-    out = prog.solve(solver, **solver_options)
+    out = prog.solve_with(psd_factor(S)[None], Cs, solver, **solver_options)
     if orthogonal:
         G_ref, H_ref = (a[0] for a in kalman_maps_closed_form(prior_s.cov[None], Cs, meas_s.R))
         ref_name = "closed form, eqs. (H), (G)"
@@ -405,9 +415,8 @@ def solve_per_component(factors: np.ndarray, C: np.ndarray, solver: str = DEFAUL
     prog = get_program(1, n, m, rebuild=rebuild)
     outs = []
     for i in range(M):
-        prog.set_data(factors[i : i + 1], C[i : i + 1])
         try:
-            outs.append(prog.solve(solver, **solver_options))
+            outs.append(prog.solve_with(factors[i : i + 1], C[i : i + 1], solver, **solver_options))
         except SolverFailedError as exc:
             raise SolverFailedError(f"component {i}: {exc}", exc.status) from None
     its = [o["iterations"] for o in outs]

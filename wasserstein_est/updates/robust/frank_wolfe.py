@@ -887,8 +887,10 @@ def wdr_frank_wolfe_batch(mu, Sigma, n: int, rho, *, tol: float = DEFAULT_TOL,
     Raises
     ------
     ValueError
-        On mis-shaped or non-finite input, a ``Sigma`` that is not symmetric positive definite, or a bad
-        ``n``/``rho``/``tol``/``warm_start``.
+        On mis-shaped or non-finite input, a ``Sigma`` that is not symmetric positive definite, a bad
+        ``n``/``rho``/``tol``/``warm_start``, or a radius beyond
+        :data:`~wasserstein_est.updates.robust.frank_wolfe.MAX_UNIT_RADIUS` times its problem's scale
+        (as :func:`~wasserstein_est.wdr_frank_wolfe`; large radii below it take the gain-space root).
     """
     muv = check_array(mu, "mu", ndim=2)
     B, d = muv.shape
@@ -982,7 +984,10 @@ def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER,
     Sg = Sig / scale[:, None, None]
     rh = rho / np.sqrt(scale)
     tr_xx = np.trace(Sg[:, :n, :n], axis1=1, axis2=2)
-    active = rho > 0
+    for i in np.flatnonzero(rh > MAX_UNIT_RADIUS):  # as the single solver: refused with the leading-order gain
+        check_unit_radius(float(rh[i]), float(scale[i]))
+    large = (rho > 0) & (rh >= GAIN_SPACE_RADIUS)  # as the single solver: the gain-space root, no Frank-Wolfe
+    active = (rho > 0) & ~large
     S = Sg.copy()
     G, obj = _batch_gain(S, n)
     if G_warm is not None and active.any():
@@ -996,16 +1001,18 @@ def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER,
     gap = np.zeros(B)
     converged = ~active
     monitor = _Stall(B)
+    stalled = np.zeros(B, dtype=bool)
     for k in range(max_iter + 1):
-        if converged.all():
+        if (converged | stalled).all():
             break
-        todo = ~converged
+        todo = ~converged & ~stalled
         L = _batch_oracle(Sg, n, G, rh, tr_xx, todo)
         E = L - S
         gap = np.where(todo, _batch_gap(E, G, n), gap)
         converged |= todo & (gap <= tol * obj)
-        todo = ~converged
-        todo &= ~monitor.stalled(k, gap, tol * obj, max_iter, todo)
+        todo = ~converged & ~stalled
+        stalled |= monitor.stalled(k, gap, tol * obj, max_iter, todo)
+        todo &= ~stalled
         if not todo.any() or k == max_iter:
             break
         alpha = _batch_exact_alpha(S, E, n, todo)
@@ -1014,10 +1021,12 @@ def solve_batch_checked(Sig, n, rho, tol=DEFAULT_TOL, max_iter=DEFAULT_MAX_ITER,
         G = np.where(todo[:, None, None], G_new, G)
         obj = np.where(todo, obj_new, obj)
         iters += todo
-    for i in np.flatnonzero(active & ~converged):  # stalled (a large radius): finish in gain space
-        if rh[i] > MAX_UNIT_RADIUS:
-            continue
-        S2, G2, obj2, gap2, k2, status2 = gain_space_solve(Sg[i], n, float(rh[i]), tol, G[i])
+    # stalled problems (not those stopped by the caller's max_iter) are finished in gain space, as the
+    # single solver does; the large radii are solved there from the start
+    converged[large] = False
+    for i in np.flatnonzero((active & stalled & ~converged) | large):
+        G0 = G[i] if active[i] else (None if G_warm is None else G_warm[i])
+        S2, G2, obj2, gap2, k2, status2 = gain_space_solve(Sg[i], n, float(rh[i]), tol, G0)
         if status2 == "optimal":
             S[i], G[i], obj[i], gap[i], converged[i] = S2, G2, obj2, gap2, True
             iters[i] += k2
