@@ -107,8 +107,10 @@ for name, opts in methods.items():
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-here = Path(__file__).resolve().parent if "__file__" in globals() else Path("examples")
-table = json.loads((here / "data" / "lorenz_heldout_sakov2012.json").read_text())
+# the data folder next to this file (sphinx-gallery runs it from its own folder, without __file__)
+here = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
+data = next(p for p in (here / "data", here / "examples" / "data") if (p / "lorenz_heldout_sakov2012.json").is_file())
+table = json.loads((data / "lorenz_heldout_sakov2012.json").read_text())
 sizes = sorted(int(N) for N in table["sizes"])
 labels = {"enkf": "our EnKF (sqrt)", "pf": "our PF", "etpf": "ETPF", "hybrid_etpf": "hybrid ETPF -> ETKF",
           "dapper enkf": "DAPPER EnKF('Sqrt')", "dapper pf": "DAPPER PartFilt"}
