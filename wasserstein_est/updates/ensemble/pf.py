@@ -54,8 +54,9 @@ def weighted_spread(X: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def weighted_anomalies(X: np.ndarray, w: np.ndarray) -> np.ndarray:
-    r"""Anomalies A (N, n) with :math:`A^T A = P_w` (:func:`weighted_spread`, degenerate weights included):
-    :math:`A_j = \sqrt{w_j / (1 - \sum_i w_i^2)}\,(x_j - ar x_w)`."""
+    r"""Anomalies A (N, n) with :math:`A^T A = P_w`
+    (:func:`~wasserstein_est.updates.ensemble.pf.weighted_spread`, degenerate weights included):
+    :math:`A_j = \sqrt{w_j / (1 - \sum_i w_i^2)}\,(x_j - \bar x_w)`."""
     N = X.shape[0]
     wu = w if w.max() < 1 - 1e-10 else np.full(N, 1.0 / N)
     return np.sqrt(wu / (1.0 - float(wu @ wu)))[:, None] * (X - wu @ X)
