@@ -147,3 +147,37 @@ def test_gsf_bound_per_component_equals_the_joint_program(M, n, m):
     assert split["objective"] == pytest.approx(ref["objective"], rel=1e-9)
     np.testing.assert_allclose(split["H"], ref["H"], atol=1e-7)
     np.testing.assert_allclose(split["G"], ref["G"], atol=1e-7)
+
+
+def test_the_shared_cached_program_is_safe_across_threads():
+    # two threads solve different mixtures of one shape through the one cached (1, n, m) program: each
+    # objective equals its own closed form (the GSF's posterior traces); unlocked, the threads overwrote each
+    # other's parameters (wrong objectives or "Already mutably borrowed")
+    import threading
+
+    from wasserstein_est.programs.linear_map import solve_gsf_bound
+
+    rng = np.random.default_rng(8)
+    n, m, M = 3, 2, 4
+    meas = we.LinearMeasurement(rng.normal(size=(m, n)), 0.5 * np.eye(m))
+    mixes = [we.GaussianMixture(np.full(M, 1 / M), rng.normal(size=(M, n)),
+                                [s * (np.eye(n) + 0.3 * np.diag(rng.uniform(size=n))) for _ in range(M)])
+             for s in (1.0, 50.0)]
+    refs = [float(np.trace(we.gsf_update(mx, meas, np.zeros(m)).covs, axis1=1, axis2=2).sum()) for mx in mixes]
+    results, errors = [[], []], []
+
+    def work(i):
+        for _ in range(8):
+            try:
+                results[i].append(solve_gsf_bound(mixes[i], meas).objective)
+            except Exception as exc:  # noqa: BLE001 - any exception is the failure under test
+                errors.append(repr(exc))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    for i in (0, 1):
+        np.testing.assert_allclose(results[i], refs[i], rtol=1e-6)

@@ -27,8 +27,11 @@ LP_MAX_PAIRS = 2500
 
 class _TransportLP:
     def __init__(self, Ma: int, Mb: int):
+        import threading
+
         import cvxpy as cp  # only for the LP forms: the default paths need POT alone
 
+        self.lock = threading.RLock()
         self.D = cp.Parameter((Ma, Mb), nonneg=True)
         self.wa = cp.Parameter(Ma, nonneg=True)
         self.wb = cp.Parameter(Mb, nonneg=True)
@@ -59,24 +62,25 @@ def solve_transport_lp(D: np.ndarray, wa: np.ndarray, wb: np.ndarray, solver: st
     from .linear_map import CLARABEL_TIGHT
 
     lp = _lp(*D.shape)
-    lp.D.value, lp.wa.value, lp.wb.value = D, wa, wb
-    # Tight tolerances first: the distance is the square root of the LP optimum, so an
-    # optimality gap of 1e-8 (Clarabel's default) shows as ~1e-4 in MW2 between identical
-    # mixtures.  When Clarabel cannot reach them ("optimal_inaccurate", seen on some
-    # reduction steps of the Duffing campaign), it is re-solved at its defaults.
-    attempts = [CLARABEL_TIGHT, {}] if solver == "CLARABEL" else [{}]
-    for opts in attempts:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": status checked below
-            try:
-                lp.problem.solve(solver=solver, **opts)
-            except cp.error.SolverError as exc:
-                raise SolverFailedError(f"{what}: solver {solver} failed: {exc}", "solver_error") from None
-        if lp.problem.status == cp.OPTIMAL:
-            break
-    else:
-        raise SolverFailedError(f"{what}: status {lp.problem.status!r}", str(lp.problem.status))
-    return np.clip(lp.plan.value, 0.0, None)
+    with lp.lock:  # the cached program is shared: data, solve and plan in one step
+        lp.D.value, lp.wa.value, lp.wb.value = D, wa, wb
+        # Tight tolerances first: the distance is the square root of the LP optimum, so an
+        # optimality gap of 1e-8 (Clarabel's default) shows as ~1e-4 in MW2 between identical
+        # mixtures.  When Clarabel cannot reach them ("optimal_inaccurate", seen on some
+        # reduction steps of the Duffing campaign), it is re-solved at its defaults.
+        attempts = [CLARABEL_TIGHT, {}] if solver == "CLARABEL" else [{}]
+        for opts in attempts:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": status checked below
+                try:
+                    lp.problem.solve(solver=solver, **opts)
+                except cp.error.SolverError as exc:
+                    raise SolverFailedError(f"{what}: solver {solver} failed: {exc}", "solver_error") from None
+            if lp.problem.status == cp.OPTIMAL:
+                break
+        else:
+            raise SolverFailedError(f"{what}: status {lp.problem.status!r}", str(lp.problem.status))
+        return np.clip(lp.plan.value, 0.0, None)
 
 
 def solve_coupling_lp(w: np.ndarray, M: np.ndarray, solver: str = "CLARABEL") -> tuple[np.ndarray, str]:

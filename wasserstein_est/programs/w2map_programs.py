@@ -39,6 +39,7 @@ kept and the status says so.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -46,6 +47,10 @@ import numpy as np
 from ..updates.w2map_features import gain_features, quadratic_features, quadratic_size, softmax
 
 DEFAULT_SOLVER = "CLARABEL"
+
+
+#: Held while the cached program's parameters are set, it is solved and its solution read (threads share it).
+_LOCK = threading.RLock()
 
 
 @lru_cache(maxsize=16)
@@ -91,13 +96,15 @@ def gsf_class_program(Phi: np.ndarray, Xs: np.ndarray, ridge: float = 0.0, *, so
     prob, A, B, D, theta = _gsf_class_problem(N, p, Xs.shape[1])
     norm = np.sqrt(np.mean(Phi**2, axis=0))
     norm = np.where(norm > 0, norm, 1.0)
-    A.value = Phi / norm / np.sqrt(N)
-    B.value = Xs / np.sqrt(N)
-    D.value = np.sqrt(ridge) * np.diag(1.0 / norm)
-    prob.solve(solver=solver)
-    if prob.status != "optimal":
-        raise SolverFailedError(f"GSF-class least-squares program: solver status {prob.status!r}", prob.status)
-    return theta.value / norm[:, None], prob.status
+    with _LOCK:  # the cached program is shared: data, solve and the solution in one step
+        A.value = Phi / norm / np.sqrt(N)
+        B.value = Xs / np.sqrt(N)
+        D.value = np.sqrt(ridge) * np.diag(1.0 / norm)
+        prob.solve(solver=solver)
+        status, theta_value = prob.status, theta.value
+    if status != "optimal":
+        raise SolverFailedError(f"GSF-class least-squares program: solver status {status!r}", status)
+    return theta_value / norm[:, None], status
 
 
 def joint_objective(W: np.ndarray, coef: np.ndarray, Ys: np.ndarray, Xs: np.ndarray, ridge: float) -> float:

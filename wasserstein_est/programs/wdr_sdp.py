@@ -47,6 +47,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
+import threading
 from functools import lru_cache
 
 import cvxpy as cp
@@ -126,6 +127,10 @@ class WorstCaseProgram:
         self.problem = cp.Problem(cp.Maximize(cp.trace(self.D @ S) + self.sigma2 * self.t), cons)
         if not self.problem.is_dpp():
             raise AssertionError("WorstCaseProgram must be DPP")
+
+
+#: Held while a cached program's parameters are set, it is solved and its solution read (threads share them).
+_LOCK = threading.RLock()
 
 
 @lru_cache(maxsize=16)
@@ -216,10 +221,11 @@ def solve_wdr_sdp(mu, Sigma, n: int, rho: float, *, solver: str = DEFAULT_SOLVER
     d = muv.shape[0]
     s = float(np.trace(Sig)) / d
     prog = _wdr_program(d, n)
-    prog.Sigma.value = Sig / s
-    prog.rho2.value = rho**2 / s
-    out = _solve(prog.problem, solver, solver_options)
-    S = s * symmetric_part(prog.S.value)
+    with _LOCK:  # the cached program is shared: data, solve and the solution in one step
+        prog.Sigma.value = Sig / s
+        prog.rho2.value = rho**2 / s
+        out = _solve(prog.problem, solver, solver_options)
+        S = s * symmetric_part(prog.S.value)
     G, f_gain = bayes_gain(S, n)
     return WDRSDPResult(
         S=S,
@@ -276,15 +282,17 @@ def worst_case_mse_sdp(G, mu, Sigma, n: int, rho: float, *, solver: str = DEFAUL
     A = np.hstack([np.eye(n), -Gm])
     s = float(np.trace(Sig)) / d
     prog = _worst_case_program(d)
-    prog.Sigma.value = Sig / s
-    prog.rho2.value = rho**2 / s
-    prog.D.value = symmetric_part(A.T @ A)
-    prog.sigma2.value = float(np.linalg.norm(A, 2) ** 2)
-    out = _solve(prog.problem, solver, solver_options, CLARABEL_DEFAULT)
+    with _LOCK:  # the cached program is shared: data, solve and the solution in one step
+        prog.Sigma.value = Sig / s
+        prog.rho2.value = rho**2 / s
+        prog.D.value = symmetric_part(A.T @ A)
+        prog.sigma2.value = float(np.linalg.norm(A, 2) ** 2)
+        out = _solve(prog.problem, solver, solver_options, CLARABEL_DEFAULT)
+        S_worst, shift2 = s * symmetric_part(prog.S.value), s * float(prog.t.value)
     return WorstCaseResult(
         value=s * out["value"],
-        S=s * symmetric_part(prog.S.value),
-        mean_shift2=s * float(prog.t.value),
+        S=S_worst,
+        mean_shift2=shift2,
         status=out["status"],
         solver=solver.upper(),
         timings=out["timings"],
