@@ -66,10 +66,17 @@ def _predict_t(x, P, F, Q, xo, Po, W):
                 w = W[k, j]
                 for b in range(B):
                     o[b] += f * w[b]
-    for i in range(n):
+    _symmetrize_t(Po)
+
+
+@njit(cache=True)
+def _symmetrize_t(A):
+    """:math:`A \leftarrow \tfrac12 (A + A^T)` in place for an entries-first stack A (d, d, B)."""
+    d, _, B = A.shape
+    for i in range(d):
         for j in range(i):
-            u = Po[i, j]
-            v = Po[j, i]
+            u = A[i, j]
+            v = A[j, i]
             for b in range(B):
                 s = 0.5 * (u[b] + v[b])
                 u[b] = s
@@ -128,14 +135,7 @@ def _update_t(x, P, y, C, R, LR, lo, hi, xo, Po, ll, good, PCt, S, LS, Kg, LP, P
                 p = PCt[k, c2]
                 for b in range(B):
                     o[b] += c * p[b]
-    for a in range(m):
-        for c2 in range(a):
-            u = S[a, c2]
-            v = S[c2, a]
-            for b in range(B):
-                s = 0.5 * (u[b] + v[b])
-                u[b] = s
-                v[b] = s
+    _symmetrize_t(S)
     for b in range(B):  # the range that needs no rescaling: max_a S_aa (NaN fails)
         smax = S[0, 0, b]
         for a in range(1, m):
