@@ -263,3 +263,16 @@ def test_a_misspelled_flag_gets_the_subcommands_usage_and_the_closest_flag(capsy
     assert err.startswith("usage: wasserstein-est duffing ")
     assert err.strip().endswith("wasserstein-est duffing: error: unrecognized arguments: --n-trials 2 "
                                 "(did you mean --trials?)")
+
+
+def test_results_that_cannot_be_written_are_one_line_and_the_trials_kept(tmp_path, capsys, monkeypatch):
+    from wasserstein_est.experiments.duffing import report
+
+    def refuse(records, config, out):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(report, "write_outputs", refuse)
+    assert duffing(tmp_path) == 2
+    assert one_error_line(capsys) == (f"cannot write the results to {tmp_path}: Permission denied "
+                                      f"(the trials are kept in {tmp_path}/trials.jsonl)")
+    assert len((tmp_path / "trials.jsonl").read_text().splitlines()) == 1

@@ -350,6 +350,16 @@ def _run_campaign_command(prog: str, run_campaign, config, args, workers: int, *
     return records, None
 
 
+def _write_results(write_outputs, records, config, out) -> tuple[dict | None, str | None]:
+    """``(write_outputs(records, config, out), None)``, or ``(None, message)`` when the folder cannot be written
+    (the message says the trials are kept)."""
+    try:
+        return write_outputs(records, config, out), None
+    except OSError as exc:
+        return None, (f"cannot write the results to {out}: {exc.strerror or exc} "
+                      f"(the trials are kept in {out}/trials.jsonl)")
+
+
 def _workers(args) -> int:
     """``--workers``, or by default the available cores, at most ``--trials`` (every campaign command)."""
     return args.workers if args.workers is not None else max(1, min(_available_cores(), args.trials))
@@ -388,11 +398,9 @@ def _cmd_duffing(args) -> int:
     records, rc = _run_campaign_command("wasserstein-est duffing", run_campaign, config, args, workers)
     if records is None:
         return rc
-    try:
-        summary = write_outputs(records, config, args.out)
-    except OSError as exc:
-        return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
-                    f"(the trials are kept in {args.out}/trials.jsonl)")
+    summary, problem = _write_results(write_outputs, records, config, args.out)
+    if problem:
+        return fail(problem)
     print(format_summary(summary))
     if hint := _documented_campaign_hint(config, args.trials):
         print(hint)
@@ -439,19 +447,18 @@ def _cmd_robust(args) -> int:
     except ValueError as exc:
         return fail(exc)
     t0 = time.perf_counter()
-    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, _workers(args),
+    workers = _workers(args)
+    records, rc = _run_campaign_command("wasserstein-est robust", run_campaign, config, args, workers,
                                         units_per_trial=len(config.settings), unit="setting")
     if records is None:
         return rc
     elapsed = time.perf_counter() - t0
-    try:
-        summary = write_outputs(records, config, args.out)
-    except OSError as exc:
-        return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
-                    f"(the trials are kept in {args.out}/trials.jsonl)")
+    summary, problem = _write_results(write_outputs, records, config, args.out)
+    if problem:
+        return fail(problem)
     print(format_summary(summary))
     figs = [f for f in FIGURES if f[4:-4] in config.settings]
-    print(f"campaign time {elapsed:.1f} s ({_workers(args) if args.scheduler is None else 'Dask'} worker(s)); "
+    print(f"campaign time {elapsed:.1f} s ({workers if args.scheduler is None else 'Dask'} worker(s)); "
           f"results in {args.out}: config.json, trials.jsonl, curves.csv, summary.json, README.md, {', '.join(figs)}")
     return 0
 
@@ -529,12 +536,11 @@ def _cmd_lorenz(args) -> int:
         return rc
     elapsed = time.perf_counter() - t0
     try:
-        summary = write_outputs(records, config, args.out)
-    except OSError as exc:
-        return fail(f"cannot write the results to {args.out}: {exc.strerror or exc} "
-                    f"(the trials are kept in {args.out}/trials.jsonl)")
+        summary, problem = _write_results(write_outputs, records, config, args.out)
     except ValueError as exc:
         return fail(exc)
+    if problem:
+        return fail(problem)
     print(format_summary(summary))
     print(f"campaign time {elapsed:.1f} s; results in {args.out}: config.json, trials.jsonl, summary.json, {FIGURE}")
     return 0
